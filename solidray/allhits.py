@@ -1,0 +1,458 @@
+"""Casting many rays against many patches through the chip.
+
+:func:`all_hits` is the host of the chip: it culls patches per ray with a bounding volume
+hierarchy of the patches' control-point boxes, prescales each surviving ray/patch pair
+into the chip's frame, runs the chip's search (:mod:`solidray.kernel._chip`), and returns
+every result subpatch as flat parallel arrays sorted by (ray, t_in).
+
+The work is split into chunks of rays; each chunk is one compiled, GIL-free call, and the
+chunks run on a thread pool.  Chunks are concatenated in ray order, so the output is the
+same bits whatever the number of threads.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .kernel import KernelConfig
+from .kernel._chip import JIT, intersect_pair, slab, workspace
+from .patchset import PatchSet
+
+__all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "check_patches"]
+
+# BVH leaves hold at most this many patches: a leaf test is one slab test per patch.
+_LEAF_SIZE = 4
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Every result subpatch of a set of rays against a set of patches.
+
+    Attributes
+    ----------
+    ray, patch : (n,) int
+        Ray and patch index of each result.
+    u0, u1, v0, v1 : (n,) float
+        The result's parameter box on its original patch.
+    t_in, t_out : (n,) float
+        Where the ray is inside the result's padded box, in world distance along the unit
+        direction from the ray's origin.
+    depth : (n,) int
+        Subdivision level of the result.
+    normal : (n, 3) float
+        Unit normal from the result's corner control points (dS/du x dS/dv orientation);
+        zero for a subpatch collapsed to a point.
+    nodes, subdivisions, results : (R,) int
+        Per-ray counters: boxes tested by the chip (roots included), quadrant splits, and
+        result subpatches.
+    reduced : (R,) int
+        Per ray, how many times a pair's results overflowed ``KernelConfig.max_results``
+        and the pair was searched again 4 levels shallower (its results then have a
+        smaller ``depth``).  This happens only where a ray meets a whole curve of the
+        surface: lying in a planar face, or through a pole where 2**D subpatches touch.
+    pairs : int
+        Ray/patch pairs that reached the chip after culling.
+    """
+
+    ray: np.ndarray
+    patch: np.ndarray
+    u0: np.ndarray
+    u1: np.ndarray
+    v0: np.ndarray
+    v1: np.ndarray
+    t_in: np.ndarray
+    t_out: np.ndarray
+    depth: np.ndarray
+    normal: np.ndarray
+    nodes: np.ndarray
+    subdivisions: np.ndarray
+    results: np.ndarray
+    reduced: np.ndarray
+    pairs: int
+
+    def __len__(self) -> int:
+        return self.ray.shape[0]
+
+    @property
+    def u(self) -> np.ndarray:
+        """(n,) float: centre of each result's u-interval."""
+        return 0.5 * (self.u0 + self.u1)
+
+    @property
+    def v(self) -> np.ndarray:
+        """(n,) float: centre of each result's v-interval."""
+        return 0.5 * (self.v0 + self.v1)
+
+    @property
+    def t(self) -> np.ndarray:
+        """(n,) float: centre of each result's t-interval."""
+        return 0.5 * (self.t_in + self.t_out)
+
+
+# ---------------------------------------------------------------------------------------
+# Input checks
+
+
+def check_patches(patches) -> np.ndarray:
+    """Validate control points and return them as contiguous (P, 4, 4, 3) float64."""
+    if isinstance(patches, PatchSet):
+        return patches.control_points
+    try:
+        cp = np.asarray(patches, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"patches must be a (P, 4, 4, 3) float array: {exc}") from None
+    if cp.ndim == 3 and cp.shape == (4, 4, 3):
+        cp = cp[None]
+    if cp.ndim != 4 or cp.shape[1:] != (4, 4, 3):
+        raise ValueError(f"patches must have shape (P, 4, 4, 3), got {cp.shape}")
+    if not np.all(np.isfinite(cp)):
+        bad = int(np.argwhere(~np.isfinite(cp).all(axis=(1, 2, 3)))[0, 0])
+        raise ValueError(f"patches contain NaN or inf (first in patch {bad})")
+    return np.ascontiguousarray(cp)
+
+
+def check_rays(origins, directions):
+    """Validate rays; return contiguous (R, 3) origins and *unit* directions.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, NaN or inf, a zero direction, or a direction whose length overflows.
+    """
+    try:
+        o = np.asarray(origins, dtype=np.float64)
+        d = np.asarray(directions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"origins and directions must be (R, 3) float arrays: {exc}") from None
+    if o.ndim == 1:
+        o = o[None]
+    if d.ndim == 1:
+        d = d[None]
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise ValueError(f"origins must have shape (R, 3), got {o.shape}")
+    if d.shape != o.shape:
+        if d.shape == (1, 3):
+            d = np.broadcast_to(d, o.shape)
+        else:
+            raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+    for name, arr in (("origins", o), ("directions", d)):
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.argwhere(~np.isfinite(arr).all(axis=1))[0, 0])
+            raise ValueError(f"{name} contain NaN or inf (first at ray {bad})")
+    # Normalize without overflow: scale by the largest component first
+    big = np.abs(d).max(axis=1)
+    if np.any(big == 0.0):
+        raise ValueError(f"direction of ray {int(np.argmax(big == 0.0))} is zero")
+    ds = d / big[:, None]
+    n = np.sqrt((ds * ds).sum(axis=1))
+    du = ds / n[:, None]
+    return np.ascontiguousarray(o), np.ascontiguousarray(du)
+
+
+# ---------------------------------------------------------------------------------------
+# Culling: a bounding volume hierarchy over the patches' control-point boxes
+
+
+@dataclass(frozen=True)
+class Bvh:
+    """Flattened BVH over patch boxes.
+
+    Attributes
+    ----------
+    lo, hi : (N, 3) float
+        Node boxes.
+    child : (N,) int
+        Index of the first child (the second is ``child + 1``); -1 for a leaf.
+    start, count : (N,) int
+        A leaf's range in ``order``.
+    order : (P,) int
+        Patch indices in leaf order.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    child: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+    order: np.ndarray
+
+
+@njit(**JIT)
+def _build_bvh(plo, phi, leaf_size):
+    # Median split on the widest axis of the box centres, breadth-first into flat arrays
+    p = plo.shape[0]
+    cap = 2 * p + 1
+    lo = np.empty((cap, 3))
+    hi = np.empty((cap, 3))
+    child = np.full(cap, -1, np.int64)
+    start = np.zeros(cap, np.int64)
+    count = np.zeros(cap, np.int64)
+    order = np.arange(p)
+    cen = 0.5 * (plo + phi)
+    start[0] = 0
+    count[0] = p
+    n_nodes = 1
+    todo = np.empty(cap, np.int64)
+    todo[0] = 0
+    nt = 1
+    while nt > 0:
+        nt -= 1
+        k = todo[nt]
+        s = start[k]
+        c = count[k]
+        for ax in range(3):
+            lo[k, ax] = np.inf
+            hi[k, ax] = -np.inf
+        for x in range(s, s + c):
+            i = order[x]
+            for ax in range(3):
+                if plo[i, ax] < lo[k, ax]:
+                    lo[k, ax] = plo[i, ax]
+                if phi[i, ax] > hi[k, ax]:
+                    hi[k, ax] = phi[i, ax]
+        if c <= leaf_size:
+            continue
+        # Widest axis of the centres
+        best = 0
+        width = -1.0
+        for ax in range(3):
+            cmin = np.inf
+            cmax = -np.inf
+            for x in range(s, s + c):
+                v = cen[order[x], ax]
+                cmin = min(cmin, v)
+                cmax = max(cmax, v)
+            if cmax - cmin > width:
+                width = cmax - cmin
+                best = ax
+        seg = order[s:s + c].copy()
+        keys = cen[seg, best]
+        # Stable sort keeps the build deterministic for equal centres
+        idx = np.argsort(keys, kind="mergesort")
+        order[s:s + c] = seg[idx]
+        half = c // 2
+        left = n_nodes
+        n_nodes += 2
+        child[k] = left
+        start[left] = s
+        count[left] = half
+        start[left + 1] = s + half
+        count[left + 1] = c - half
+        todo[nt] = left
+        todo[nt + 1] = left + 1
+        nt += 2
+    return lo[:n_nodes], hi[:n_nodes], child[:n_nodes], start[:n_nodes], count[:n_nodes], order
+
+
+def build_bvh(patches) -> Bvh:
+    """BVH over the control-point boxes of ``patches`` ((P, 4, 4, 3) float).
+
+    The box of a Bezier patch's control points contains the patch (convex hull property).
+    """
+    cp = check_patches(patches)
+    plo = cp.min(axis=(1, 2))
+    phi = cp.max(axis=(1, 2))
+    if cp.shape[0] == 0:
+        z = np.zeros((0, 3))
+        e = np.zeros(0, np.int64)
+        return Bvh(z, z, e, e, e, e)
+    return Bvh(*_build_bvh(plo, phi, _LEAF_SIZE))
+
+
+@njit(**JIT)
+def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1,
+                world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
+                max_results):
+    nr = r1 - r0
+    cnt = np.zeros((nr, 4), np.int64)
+    cap = max(16, 8 * nr)
+    out_i = np.empty((cap, 5), np.int64)
+    out_f = np.empty((cap, 5))
+    n_out = 0
+    pairs = 0
+    ws = workspace(max_depth)
+    r_cap = min(64, max_results)
+    res_i = np.empty((r_cap, 3), np.int64)
+    res_f = np.empty((r_cap, 5))
+    u = 2.0 ** -53
+    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    node_stack = np.empty(128, np.int64)
+    bx = np.empty((2, 3))
+    inv = np.empty(3)
+    n_nodes = blo.shape[0]
+    for r in range(r0, r1):
+        o = origins[r]
+        d = dirs[r]
+        for c in range(3):
+            inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
+        if n_nodes == 0:
+            continue
+        ns = 1
+        node_stack[0] = 0
+        while ns > 0:
+            ns -= 1
+            k = node_stack[ns]
+            for c in range(3):
+                bx[0, c] = blo[k, c]
+                bx[1, c] = bhi[k, c]
+            ti, to = slab(bx, o, d, inv, widen)
+            if ti > to:
+                continue
+            if bchild[k] >= 0:
+                if ns + 2 > node_stack.shape[0]:
+                    grown = np.empty(2 * node_stack.shape[0], np.int64)
+                    grown[:ns] = node_stack[:ns]
+                    node_stack = grown
+                node_stack[ns] = bchild[k] + 1
+                node_stack[ns + 1] = bchild[k]
+                ns += 2
+                continue
+            for x in range(bstart[k], bstart[k] + bcount[k]):
+                p = border[x]
+                for c in range(3):
+                    bx[0, c] = cps[p, 0, 0, c]
+                    bx[1, c] = cps[p, 0, 0, c]
+                for i in range(4):
+                    for j in range(4):
+                        for c in range(3):
+                            v = cps[p, i, j, c]
+                            if v < bx[0, c]:
+                                bx[0, c] = v
+                            elif v > bx[1, c]:
+                                bx[1, c] = v
+                ti, to = slab(bx, o, d, inv, widen)
+                if ti > to:
+                    continue
+                pairs += 1
+                # The chip: prescale this pair and search it; with more room, or at last
+                # with less depth, while its results overflow
+                depth = max_depth
+                while True:
+                    nres, nodes, subs = intersect_pair(
+                        cps[p], o, d, world_frame, bits, guard, depth, min(stage_length, depth),
+                        stages, accuracy, nearest, ws, res_i, res_f)
+                    cnt[r - r0, 0] += nodes
+                    cnt[r - r0, 1] += subs
+                    if nres <= r_cap:
+                        break
+                    if r_cap < max_results:
+                        r_cap = min(2 * r_cap, max_results)
+                        res_i = np.empty((r_cap, 3), np.int64)
+                        res_f = np.empty((r_cap, 5))
+                    else:
+                        depth = max(1, depth - 4)
+                        cnt[r - r0, 3] += 1
+                cnt[r - r0, 2] += nres
+                if n_out + nres > cap:
+                    cap = 2 * (n_out + nres)
+                    gi = np.empty((cap, 5), np.int64)
+                    gf = np.empty((cap, 5))
+                    gi[:n_out] = out_i[:n_out]
+                    gf[:n_out] = out_f[:n_out]
+                    out_i = gi
+                    out_f = gf
+                for y in range(nres):
+                    out_i[n_out, 0] = r
+                    out_i[n_out, 1] = p
+                    out_i[n_out, 2] = res_i[y, 0]
+                    out_i[n_out, 3] = res_i[y, 1]
+                    out_i[n_out, 4] = res_i[y, 2]
+                    for c in range(5):
+                        out_f[n_out, c] = res_f[y, c]
+                    n_out += 1
+    return out_i[:n_out], out_f[:n_out], cnt, pairs
+
+
+def _n_threads(threads):
+    if threads is None:
+        threads = os.cpu_count() or 1
+    if not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    return int(threads)
+
+
+def all_hits(patches, origins, directions, config: KernelConfig | None = None, *,
+             bvh: Bvh | None = None, threads: int | None = None, chunk: int = 256) -> Hits:
+    """Every result subpatch of every ray against every patch.
+
+    Parameters
+    ----------
+    patches : (P, 4, 4, 3) float or PatchSet
+        Control points ``[i_u, j_v, xyz]``.
+    origins : (R, 3) float
+    directions : (R, 3) float
+        Need not be unit length; t is reported along the unit direction.
+    config : KernelConfig, optional
+        The chip's parameters (default ``KernelConfig()``: L = 24, D = 21, all mode).
+    bvh : Bvh, optional
+        A prebuilt :func:`build_bvh` of the same patches, to reuse across calls.
+    threads : int, optional
+        Worker threads (default: all cores).  The output does not depend on it.
+    chunk : int
+        Rays per compiled call.
+
+    Returns
+    -------
+    Hits
+        Flat arrays sorted by (ray, t_in, patch, u0, v0).  In nearest mode each ray/patch
+        pair contributes at most its nearest result.
+    """
+    cfg = KernelConfig() if config is None else config
+    if not isinstance(cfg, KernelConfig):
+        raise ValueError(f"config must be a KernelConfig, got {type(cfg).__name__}")
+    cp = check_patches(patches)
+    o, d = check_rays(origins, directions)
+    if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    tree = build_bvh(cp) if bvh is None else bvh
+    if tree.order.shape[0] != cp.shape[0]:
+        raise ValueError("bvh was built for a different patch set")
+    nr = o.shape[0]
+    acc = 0.0 if cfg.accuracy is None else cfg.accuracy
+    bounds = [(s, min(s + chunk, nr)) for s in range(0, nr, chunk)]
+
+    def run(b):
+        return _cast_chunk(cp, tree.lo, tree.hi, tree.child, tree.start, tree.count, tree.order,
+                           o, d, b[0], b[1], cfg.frame == "world", cfg.bits, cfg.guard_bits,
+                           cfg.max_depth, cfg.stage_length, cfg.stages, acc, cfg.nearest,
+                           cfg.max_results)
+
+    nt = min(_n_threads(threads), max(1, len(bounds)))
+    if nt == 1:
+        parts = [run(b) for b in bounds]
+    else:
+        with ThreadPoolExecutor(nt) as pool:
+            parts = list(pool.map(run, bounds))
+    return _gather(parts, nr)
+
+
+def _gather(parts, nr) -> Hits:
+    if parts:
+        oi = np.concatenate([p[0] for p in parts])
+        of = np.concatenate([p[1] for p in parts])
+        cnt = np.concatenate([p[2] for p in parts])
+        pairs = int(sum(p[3] for p in parts))
+    else:
+        oi = np.zeros((0, 5), np.int64)
+        of = np.zeros((0, 5))
+        cnt = np.zeros((0, 4), np.int64)
+        pairs = 0
+    depth = oi[:, 4]
+    size = np.ldexp(1.0, -depth)
+    u0 = oi[:, 2] * size
+    v0 = oi[:, 3] * size
+    key = np.lexsort((v0, u0, oi[:, 1], of[:, 0], oi[:, 0]))
+    oi = oi[key]
+    of = of[key]
+    size = size[key]
+    u0 = u0[key]
+    v0 = v0[key]
+    return Hits(ray=oi[:, 0].copy(), patch=oi[:, 1].copy(), u0=u0, u1=u0 + size, v0=v0,
+                v1=v0 + size, t_in=of[:, 0].copy(), t_out=of[:, 1].copy(), depth=oi[:, 4].copy(),
+                normal=np.ascontiguousarray(of[:, 2:5]), nodes=cnt[:, 0].copy(),
+                subdivisions=cnt[:, 1].copy(), results=cnt[:, 2].copy(), reduced=cnt[:, 3].copy(),
+                pairs=pairs)

@@ -1,0 +1,1359 @@
+"""STEP import: solids, faces, trim loops and bicubic Bezier patches, in millimetres.
+
+This is the one module of solidray that imports OCP (OCCT's Python binding).  Everything
+it returns is plain numpy data: a :class:`Model` holds its solids (names and assembly paths
+from the STEP products), its faces (surface type, orientation, (u, v) bounds, trim loops,
+measured fit error) and one :class:`~solidray.patchset.PatchSet` of bicubic Bezier patches
+that covers every face over its (u, v) bounds.  The trim loops decide which hits on those
+patches count (:meth:`Model.face_contains`).
+
+Conversion of a face (``face_patches``):
+
+* **planes** become one flat bicubic patch over the face's (u, v) bounds; **polynomial
+  B-splines / Beziers of degree <= 3** are split into Bezier patches (OCCT's
+  ``GeomConvert_BSplineSurfaceToBezierSurface``) and degree-elevated to bicubic
+  (``Geom_BezierSurface.Increase``).  Both are exact up to rounding.
+* **everything else** (cylinders, cones, spheres, tori, rational splines, revolutions,
+  extrusions, offsets, any other surface OCCT can evaluate) is fitted by bicubic Hermite
+  patches on a tensor grid over the face's (u, v) bounds: corner points, first
+  derivatives scaled by the cell sizes and the twist ``S_uv``, taken from OCCT's ``D2``.
+  The grid starts at the surface's knots (if any) and each knot interval is subdivided
+  uniformly, per direction, until the error measured against OCCT's own evaluation is
+  below the tolerance.  A tensor grid makes neighbouring patches of a face share their
+  edge curves bit for bit (no T-junctions); seams and degenerate edges (poles, apexes)
+  are snapped so that they close exactly.
+
+The achieved error of every face is *measured* (distance between patch point and OCCT's
+surface point at the same (u, v), on a 5 x 5 grid per patch), stored in
+``Face.fit_error`` and never assumed, also for the exact cases.
+
+Units: OCCT's reader converts the file's length unit to millimetres; the file's own unit
+is read from the STEP header entities and reported as ``Model.file_unit``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from . import tolerances
+from .patchset import PatchSet
+from .tolerances import length_scale
+
+from OCP.BRep import BRep_Tool
+from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
+from OCP.BRepBndLib import BRepBndLib
+from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeSolid
+from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+from OCP.BRepLib import BRepLib
+from OCP.BRepTools import BRepTools, BRepTools_WireExplorer
+from OCP.Bnd import Bnd_Box
+from OCP.GeomAbs import (GeomAbs_BezierSurface, GeomAbs_BSplineSurface, GeomAbs_Cone,
+                         GeomAbs_Cylinder, GeomAbs_Line, GeomAbs_OffsetSurface,
+                         GeomAbs_OtherSurface, GeomAbs_Plane, GeomAbs_Sphere,
+                         GeomAbs_SurfaceOfExtrusion, GeomAbs_SurfaceOfRevolution,
+                         GeomAbs_Torus, GeomAbs_BSplineCurve)
+from OCP.GeomConvert import GeomConvert, GeomConvert_BSplineSurfaceToBezierSurface
+from OCP.IFSelect import IFSelect_RetDone
+from OCP.Precision import Precision
+from OCP.ShapeAnalysis import ShapeAnalysis
+from OCP.STEPCAFControl import STEPCAFControl_Reader
+from OCP.TColGeom import TColGeom_Array2OfBezierSurface
+from OCP.TColStd import TColStd_Array1OfReal, TColStd_SequenceOfAsciiString
+from OCP.TCollection import TCollection_ExtendedString
+from OCP.TDataStd import TDataStd_Name
+from OCP.TDF import TDF_Label, TDF_LabelSequence
+from OCP.TDocStd import TDocStd_Document
+from OCP.TopAbs import (TopAbs_FACE, TopAbs_IN, TopAbs_FORWARD, TopAbs_REVERSED,
+                        TopAbs_SHELL, TopAbs_SOLID, TopAbs_WIRE)
+from OCP.TopExp import TopExp_Explorer
+from OCP.TopLoc import TopLoc_Location
+from OCP.TopoDS import TopoDS
+from OCP.UnitsMethods import UnitsMethods_LengthUnit_Millimeter
+from OCP.XCAFDoc import XCAFDoc_DocumentTool
+from OCP.gp import gp_Pnt, gp_Vec
+
+__all__ = ["CadImportError", "Solid", "Face", "Model", "load_step", "face_patches",
+           "hermite_patches", "bezier_eval", "contains_kernel"]
+
+#: Work limits (not tolerances): a face that needs more patches or rounds than this is
+#: kept at the best fit reached and reported with a warning (its fit_error says how good).
+MAX_PATCHES_PER_FACE = 1 << 16
+MAX_FIT_ROUNDS = 12
+#: Most chords per pcurve of a trim loop.
+MAX_TRIM_SEGMENTS = 1 << 20
+#: The trim kernel sorts each face's loop segments into horizontal (constant-v) bins,
+#: about this many segments per bin, at most MAX_TRIM_BINS bins per face.
+TRIM_SEGMENTS_PER_BIN = 2
+MAX_TRIM_BINS = 1 << 15
+#: Per-patch sample grid (s and t) of the fit's own error measurement; the corners are
+#: interpolated exactly, the 1/2 points sit on the peak of the Hermite error.
+FIT_SAMPLES = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+
+SURFACE_TYPES = {
+    GeomAbs_Plane: "plane", GeomAbs_Cylinder: "cylinder", GeomAbs_Cone: "cone",
+    GeomAbs_Sphere: "sphere", GeomAbs_Torus: "torus", GeomAbs_BSplineSurface: "bspline",
+    GeomAbs_BezierSurface: "bezier", GeomAbs_SurfaceOfRevolution: "revolution",
+    GeomAbs_SurfaceOfExtrusion: "extrusion", GeomAbs_OffsetSurface: "offset",
+    GeomAbs_OtherSurface: "other",
+}
+
+
+class CadImportError(ValueError):
+    """A STEP file that cannot be turned into solids; the message is one line naming the
+    file and the problem."""
+
+
+# --------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class Solid:
+    """One solid of a model.
+
+    Attributes
+    ----------
+    index : int
+    name : str
+        From the STEP product (or the XCAF label of the solid itself, where it has one).
+    path : str
+        Assembly path of product names, e.g. ``"TOP/BOTTOM/box1"``; a part holding several
+        solids appends ``[k]``; repeated instances of one product append ``#n``.
+    note : str
+        ``''`` or what was done to make it a solid (e.g. ``'closed shell treated as a
+        solid'``, ``'inside-out solid: orientation reversed'``).
+    face_indices : (f,) int
+        Indices into ``Model.faces``.
+    """
+
+    index: int
+    name: str
+    path: str
+    note: str
+    face_indices: np.ndarray
+
+
+@dataclass
+class Face:
+    """One trimmed face.
+
+    Attributes
+    ----------
+    index : int
+    solid : int
+    surface_type : str
+        'plane', 'cylinder', 'cone', 'sphere', 'torus', 'bspline', 'bezier',
+        'revolution', 'extrusion', 'offset' or 'other'.
+    reversed : bool
+        The face is REVERSED in its solid: the outward normal is ``-(S_u x S_v)``.
+    uv_bounds : (4,) float
+        ``(umin, umax, vmin, vmax)``: the patches of the face cover exactly this box.
+    loops : list of (n, 2) float
+        Boundary loops in face (u, v), outer loop first (by OCCT's ``OuterWire``), each
+        explicitly closed: ``loop[0] == loop[-1]``.  Inside is decided by the even-odd rule
+        over all loops, so the loops' directions do not matter.
+    fit_error : float
+        Largest measured distance (mm) between a patch point and OCCT's surface point at
+        the same (u, v).
+    exact : bool
+        The surface is represented exactly (plane, polynomial spline of degree <= 3).
+    patch_slice : slice
+        The face's patches in ``Model.patches``, a ``grid[0] x grid[1]`` tensor grid stored
+        u-major (patch ``(i, j)`` at ``start + i * grid[1] + j``).
+    grid : (int, int)
+        Patches in u and in v.
+    uv_scale : (2,) float
+        Upper bounds of ``|dS/du|`` and ``|dS/dv|`` over the face (mm per parameter
+        unit), from the patches' control nets; they map the trim band to (u, v).
+    """
+
+    index: int
+    solid: int
+    surface_type: str
+    reversed: bool
+    uv_bounds: np.ndarray
+    loops: list
+    fit_error: float
+    exact: bool
+    patch_slice: slice
+    grid: tuple = (1, 1)
+    uv_scale: np.ndarray = field(default_factory=lambda: np.ones(2))
+
+
+@dataclass
+class Model:
+    """Solids, faces and bicubic patches of one STEP file, in millimetres.
+
+    Attributes
+    ----------
+    path : str
+    file_unit : str
+        The length unit the file declares ('millimetre', 'inch', 'metre', ...).
+    unit : str
+        Always 'mm': lengths of the model after OCCT's conversion.
+    tolerance : float
+        Absolute fit tolerance (mm) the faces were fitted to.
+    solids, faces : list
+    patches : PatchSet
+    warnings : list of str
+        What was skipped or repaired (free faces, open shells, faces that missed the
+        tolerance ...).
+    seconds : float
+        Wall time of the import.
+    length_scale : float
+        Bounding-box diagonal (mm) the relative tolerances were scaled by.
+    """
+
+    path: str
+    file_unit: str
+    unit: str
+    tolerance: float
+    solids: list
+    faces: list
+    patches: PatchSet
+    warnings: list
+    seconds: float
+    length_scale: float = 1.0
+    _occt_faces: list = field(default=None, repr=False, compare=False)
+    _occt_solids: list = field(default=None, repr=False, compare=False)
+    _trim: tuple = field(default=None, repr=False, compare=False)
+
+    def __getstate__(self):
+        # OCCT handles do not pickle: ship the numpy data only
+        state = dict(self.__dict__)
+        state["_occt_faces"] = None
+        state["_occt_solids"] = None
+        state["_trim"] = None
+        return state
+
+    # -- trimming --------------------------------------------------------------------
+    def trim_arrays(self):
+        """Flat arrays of all loops, as the trim kernel wants them (built once)."""
+        if self._trim is None:
+            self._trim = trim_arrays(self.faces)
+        return self._trim
+
+    def face_contains(self, face_ids, u, v, band=None):
+        """Whether face points (u, v) lie on the trimmed faces (boundary counts as inside).
+
+        Parameters
+        ----------
+        face_ids : (n,) int
+            Face index per query (``Model.faces``); negative (an untrimmed patch) is
+            always inside.
+        u, v : (n,) float
+            Face parameters, e.g. ``param_map`` applied to a hit's patch (s, t).
+        band : float, optional
+            Boundary band in mm (default ``TRIM_BAND_FACTOR * tolerance``): points closer
+            than this to a loop (through the face's ``uv_scale``) count as inside.
+
+        Returns
+        -------
+        (n,) bool
+        """
+        face_ids = np.ascontiguousarray(face_ids, dtype=np.int64).reshape(-1)
+        u = np.ascontiguousarray(u, dtype=np.float64).reshape(-1)
+        v = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
+        if not (face_ids.shape == u.shape == v.shape):
+            raise ValueError("face_ids, u and v must have the same length")
+        if band is None:
+            band = tolerances.TRIM_BAND_FACTOR * self.tolerance
+        seg, face_bins, face_bin_ptr, bin_ptr, bin_seg, uv_scale = self.trim_arrays()
+        band_uv = np.zeros_like(uv_scale)
+        ok = uv_scale > 0.0
+        band_uv[ok] = band / uv_scale[ok]
+        out = np.empty(face_ids.shape[0], dtype=np.bool_)
+        contains_kernel(face_ids, u, v, seg, face_bins, face_bin_ptr, bin_ptr, bin_seg,
+                        band_uv, out)
+        return out
+
+    # -- helpers -----------------------------------------------------------------------
+    def patch_uv(self, patch_ids, s, t):
+        """Face (u, v) of patch points (s, t) via ``param_map``: ((n,) float, (n,) float)."""
+        pm = self.patches.param_map[np.asarray(patch_ids)]
+        s = np.asarray(s, float)
+        t = np.asarray(t, float)
+        return pm[:, 0] + s * (pm[:, 1] - pm[:, 0]), pm[:, 2] + t * (pm[:, 3] - pm[:, 2])
+
+    def surface_points(self, face_index, u, v):
+        """OCCT's own evaluation of face ``face_index`` at (u, v): (n, 3) float (mm).
+
+        Only available on the model returned by :func:`load_step` (not after pickling).
+        """
+        if self._occt_faces is None:
+            raise RuntimeError("the OCCT faces are not kept on this model (pickled copy?)")
+        ad = BRepAdaptor_Surface(self._occt_faces[face_index])
+        return eval_points(ad, np.asarray(u, float), np.asarray(v, float))
+
+    def occt_face(self, face_index):
+        """The OCCT face (TopoDS_Face, location applied) behind ``faces[face_index]``."""
+        if self._occt_faces is None:
+            raise RuntimeError("the OCCT faces are not kept on this model (pickled copy?)")
+        return self._occt_faces[face_index]
+
+    def occt_solid(self, index):
+        """The OCCT solid (TopoDS_Solid, location applied) behind ``solids[index]``."""
+        if self._occt_solids is None:
+            raise RuntimeError("the OCCT solids are not kept on this model (pickled copy?)")
+        return self._occt_solids[index]
+
+    def solid_model(self, index: int) -> "Model":
+        """A model holding only solid ``index`` (re-indexed from 0, same tolerance)."""
+        sol = self.solids[index]
+        faces, sets, occt = [], [], []
+        start = 0
+        for new_i, fi in enumerate(sol.face_indices):
+            f = self.faces[int(fi)]
+            p = self.patches.subset(np.arange(f.patch_slice.start, f.patch_slice.stop))
+            n = len(p)
+            sets.append(PatchSet(p.control_points, np.zeros(n, np.int64),
+                                 np.full(n, new_i, np.int64), p.sign, p.param_map))
+            faces.append(Face(new_i, 0, f.surface_type, f.reversed, f.uv_bounds, f.loops,
+                              f.fit_error, f.exact, slice(start, start + n), f.grid,
+                              f.uv_scale))
+            if self._occt_faces is not None:
+                occt.append(self._occt_faces[int(fi)])
+            start += n
+        solid = Solid(0, sol.name, sol.path, sol.note, np.arange(len(faces)))
+        return Model(self.path, self.file_unit, self.unit, self.tolerance, [solid], faces,
+                     PatchSet.concatenate(sets), list(self.warnings), self.seconds,
+                     self.length_scale, occt if self._occt_faces is not None else None,
+                     None if self._occt_solids is None else [self._occt_solids[index]])
+
+    @property
+    def fit_error(self) -> float:
+        """Largest measured fit error over all faces (mm)."""
+        return max((f.fit_error for f in self.faces), default=0.0)
+
+    def describe(self) -> str:
+        """A few lines for people: units, solids, faces, patches, fit error, warnings."""
+        lines = [f"{self.path}: lengths in {self.unit} (file unit: {self.file_unit}, "
+                 f"converted by OCCT's reader)",
+                 f"  {len(self.solids)} solid(s), {len(self.faces)} faces, "
+                 f"{len(self.patches)} patches; fit tolerance {self.tolerance:.3g} mm, "
+                 f"largest measured fit error {self.fit_error:.3g} mm; {self.seconds:.2f} s"]
+        for s in self.solids:
+            note = f"  ({s.note})" if s.note else ""
+            lines.append(f"  solid {s.index}: {s.name!r} at {s.path!r}, "
+                         f"{len(s.face_indices)} faces{note}")
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------
+# Bezier / Hermite maths (numpy, no OCCT)
+# --------------------------------------------------------------------------------------
+
+def bernstein3(s):
+    """Cubic Bernstein basis at s: (n,) float -> (n, 4) float."""
+    s = np.asarray(s, dtype=np.float64)
+    r = 1.0 - s
+    return np.stack([r * r * r, 3.0 * s * r * r, 3.0 * s * s * r, s * s * s], axis=-1)
+
+
+def bezier_eval(control_points, s, t):
+    """Bicubic patches on a tensor sample grid.
+
+    Parameters
+    ----------
+    control_points : (P, 4, 4, 3) float
+    s : (a,) float
+    t : (b,) float
+
+    Returns
+    -------
+    (P, a, b, 3) float
+    """
+    return np.einsum("ai,bj,pijk->pabk", bernstein3(s), bernstein3(t), control_points,
+                     optimize=True)
+
+
+def hermite_patches(S, Su, Sv, Suv, ug, vg):
+    """Bicubic Hermite patches of a tensor grid of surface samples, as Bezier nets.
+
+    Corner ``c`` of cell (i, j) with cell sizes ``du, dv`` and inward signs ``a, b``
+    (+1 at the low corner, -1 at the high one) gives the four control points nearest it:
+    ``S``, ``S + a S_u du/3``, ``S + b S_v dv/3`` and
+    ``S + a S_u du/3 + b S_v dv/3 + a b S_uv du dv/9``.  The edge curve between two cells
+    depends only on the data at its two end nodes and on the shared cell size, so
+    neighbours share it exactly.
+
+    Parameters
+    ----------
+    S, Su, Sv, Suv : (m, n, 3) float
+        Point, first derivatives and twist at the grid nodes.
+    ug : (m,) float
+    vg : (n,) float
+
+    Returns
+    -------
+    (m-1, n-1, 4, 4, 3) float
+    """
+    nu, nv = len(ug) - 1, len(vg) - 1
+    du = np.diff(ug)[:, None, None]
+    dv = np.diff(vg)[None, :, None]
+    cp = np.empty((nu, nv, 4, 4, 3))
+    for ci in (0, 1):
+        for cj in (0, 1):
+            a, b = 1 - 2 * ci, 1 - 2 * cj
+            i0, j0 = 3 * ci, 3 * cj
+            sl = (slice(ci, ci + nu), slice(cj, cj + nv))
+            p, pu, pv, puv = S[sl], Su[sl] * (a * du / 3.0), Sv[sl] * (b * dv / 3.0), \
+                Suv[sl] * (a * b * du * dv / 9.0)
+            cp[:, :, i0, j0] = p
+            cp[:, :, i0 + a, j0] = p + pu
+            cp[:, :, i0, j0 + b] = p + pv
+            cp[:, :, i0 + a, j0 + b] = p + pu + pv + puv
+    return cp
+
+
+def snap_patch_grid(cp, snap):
+    """Close seams and collapse degenerate edges of a face's patch grid, in place.
+
+    The two sides of a closed direction (a full cylinder's u = 0 and u = 2 pi) and all
+    control points of an edge of the whole grid that is one point in 3D (a sphere's poles,
+    a cone's apex) come out of OCCT equal only up to rounding.  Where they agree within
+    ``snap`` they are made bitwise equal, so that no ray can slip through.
+
+    Parameters
+    ----------
+    cp : (nu, nv, 4, 4, 3) float
+    snap : float
+        Largest distance (mm) that is closed.
+    """
+    # seam in u: the s = 1 edges of the last column are the s = 0 edges of the first
+    if np.max(np.abs(cp[-1, :, 3] - cp[0, :, 0])) <= snap:
+        cp[-1, :, 3] = cp[0, :, 0]
+    if np.max(np.abs(cp[:, -1, :, 3] - cp[:, 0, :, 0])) <= snap:
+        cp[:, -1, :, 3] = cp[:, 0, :, 0]
+    # degenerate edges of the whole grid: every control point of the edge one point
+    for edge in (cp[:, 0, :, 0], cp[:, -1, :, 3], cp[0, :, 0, :], cp[-1, :, 3, :]):
+        pts = edge.reshape(-1, 3)
+        if np.max(np.abs(pts - pts[0])) <= snap:
+            edge[...] = pts[0]
+    return cp
+
+
+def net_uv_scale(cp, param_map):
+    """Upper bounds of |dS/du| and |dS/dv| over patches: (2,) float.
+
+    ``dS/ds = 3 sum (P_{i+1,j} - P_ij) B2_i(s) B3_j(t)`` is bounded by 3 max |difference|,
+    and ``dS/du = dS/ds / (u1 - u0)``.
+    """
+    du = param_map[:, 1] - param_map[:, 0]
+    dv = param_map[:, 3] - param_map[:, 2]
+    su = 3.0 * np.linalg.norm(np.diff(cp, axis=1), axis=-1).max(axis=(1, 2)) / du
+    sv = 3.0 * np.linalg.norm(np.diff(cp, axis=2), axis=-1).max(axis=(1, 2)) / dv
+    return np.array([su.max(), sv.max()])
+
+
+def grid_nodes(breaks, counts):
+    """Nodes of intervals ``breaks[k]..breaks[k+1]`` each split uniformly in ``counts[k]``.
+
+    Parameters
+    ----------
+    breaks : (k+1,) float
+    counts : (k,) int
+
+    Returns
+    -------
+    (sum(counts) + 1,) float
+    """
+    parts = [np.linspace(breaks[k], breaks[k + 1], counts[k] + 1)[:-1]
+             for k in range(len(counts))]
+    return np.concatenate(parts + [breaks[-1:]])
+
+
+def merge_breaks(lo, hi, knots, rel):
+    """Breakpoints ``lo < k < hi`` with neighbours closer than ``rel (hi - lo)`` merged."""
+    eps = rel * (hi - lo)
+    inner = np.sort(np.asarray([k for k in knots if lo + eps < k < hi - eps], float))
+    out = [lo]
+    for k in inner:
+        if k - out[-1] > eps:
+            out.append(float(k))
+    if hi - out[-1] <= eps:
+        out.pop()
+    out.append(hi)
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------------------
+# OCCT evaluation
+# --------------------------------------------------------------------------------------
+
+def eval_points(ad, u, v):
+    """OCCT surface points at paired (u, v): (n,) float, (n,) float -> (n, 3) float."""
+    return np.array([ad.Value(a, b).Coord() for a, b in zip(u.tolist(), v.tolist())],
+                    dtype=np.float64).reshape(-1, 3)
+
+
+def eval_grid(ad, ug, vg):
+    """OCCT surface points on a tensor grid: (m,), (n,) -> (m, n, 3) float."""
+    vl = vg.tolist()
+    return np.array([[ad.Value(a, b).Coord() for b in vl] for a in ug.tolist()],
+                    dtype=np.float64).reshape(len(ug), len(vg), 3)
+
+
+def eval_grid_d2(ad, ug, vg):
+    """Point, S_u, S_v and S_uv on a tensor grid: four (m, n, 3) float arrays.
+
+    Surfaces whose second derivatives OCCT refuses (an offset of a C1 surface, a C1
+    spline) get the twist from a central difference of S_u in v instead (step
+    ``TWIST_FD_STEP_REL`` of the v-range); the fit error is measured either way.
+    """
+    p, d1u, d1v = gp_Pnt(), gp_Vec(), gp_Vec()
+    d2u, d2v, d2uv = gp_Vec(), gp_Vec(), gp_Vec()
+    h = tolerances.TWIST_FD_STEP_REL * (vg[-1] - vg[0])
+    out = []
+    vl = vg.tolist()
+    for a in ug.tolist():
+        for b in vl:
+            try:
+                ad.D2(a, b, p, d1u, d1v, d2u, d2v, d2uv)
+                twist = d2uv.Coord()
+            except Exception:
+                ad.D1(a, b + h, p, d1u, d1v)
+                hi = np.array(d1u.Coord())
+                ad.D1(a, b - h, p, d1u, d1v)
+                twist = tuple((hi - np.array(d1u.Coord())) / (2.0 * h))
+                ad.D1(a, b, p, d1u, d1v)
+            out.append(p.Coord() + d1u.Coord() + d1v.Coord() + twist)
+    arr = np.array(out, dtype=np.float64).reshape(len(ug), len(vg), 4, 3)
+    return arr[:, :, 0], arr[:, :, 1], arr[:, :, 2], arr[:, :, 3]
+
+
+def patch_errors(cp, ug, vg, ad, samples=FIT_SAMPLES):
+    """Distance between patches and OCCT's surface on a per-patch sample grid.
+
+    Parameters
+    ----------
+    cp : (nu, nv, 4, 4, 3) float
+    ug : (nu+1,) float
+    vg : (nv+1,) float
+    ad : BRepAdaptor_Surface
+    samples : (k,) float
+        s (and t) of the samples in every patch, including 0 and 1.
+
+    Returns
+    -------
+    (nu, nv, k, k) float
+    """
+    nu, nv = cp.shape[:2]
+    k = len(samples)
+    us = (ug[:-1, None] + np.diff(ug)[:, None] * samples[None, :])      # (nu, k)
+    vs = (vg[:-1, None] + np.diff(vg)[:, None] * samples[None, :])
+    ref = eval_grid(ad, us.reshape(-1), vs.reshape(-1)).reshape(nu, k, nv, k, 3)
+    got = bezier_eval(cp.reshape(-1, 4, 4, 3), samples, samples).reshape(nu, nv, k, k, 3)
+    return np.linalg.norm(got - ref.transpose(0, 2, 1, 3, 4), axis=-1)
+
+
+# --------------------------------------------------------------------------------------
+# Faces -> patches
+# --------------------------------------------------------------------------------------
+
+def _weights_constant(weights_array) -> bool:
+    w = np.array([weights_array.Value(i, j)
+                  for i in range(weights_array.LowerRow(), weights_array.UpperRow() + 1)
+                  for j in range(weights_array.LowerCol(), weights_array.UpperCol() + 1)])
+    return bool(np.ptp(w) <= tolerances.WEIGHT_EQUAL_REL * np.abs(w).max())
+
+
+def _polynomial_bspline(ad):
+    """The face's surface as a polynomial Geom_BSplineSurface of degree <= 3, or None."""
+    typ = ad.GetType()
+    if typ == GeomAbs_BSplineSurface:
+        bs = ad.BSpline()
+    elif typ == GeomAbs_BezierSurface:
+        bz = ad.Bezier()
+        if bz.UDegree() > 3 or bz.VDegree() > 3:
+            return None
+        if (bz.IsURational() or bz.IsVRational()) and not _weights_constant(bz.Weights()):
+            return None
+        bs = GeomConvert.SurfaceToBSplineSurface_s(bz)
+    else:
+        return None
+    if bs.UDegree() > 3 or bs.VDegree() > 3:
+        return None
+    if (bs.IsURational() or bs.IsVRational()) and not _weights_constant(bs.Weights()):
+        return None
+    return bs
+
+
+def exact_bspline_patches(bs, bounds):
+    """Bezier extraction of a polynomial B-spline over ``bounds``, elevated to bicubic.
+
+    Parameters
+    ----------
+    bs : Geom_BSplineSurface, polynomial, degrees <= 3
+    bounds : (4,) float
+
+    Returns
+    -------
+    cp : (nu, nv, 4, 4, 3) float
+    ug : (nu+1,) float, vg : (nv+1,) float
+        Parameter breakpoints of the patch grid.
+    """
+    u0, u1, v0, v1 = bounds
+    ptol = tolerances.KNOT_MERGE_REL * max(u1 - u0, v1 - v0)
+    conv = GeomConvert_BSplineSurfaceToBezierSurface(bs, u0, u1, v0, v1, ptol)
+    nu, nv = conv.NbUPatches(), conv.NbVPatches()
+    uk, vk = TColStd_Array1OfReal(1, nu + 1), TColStd_Array1OfReal(1, nv + 1)
+    conv.UKnots(uk)
+    conv.VKnots(vk)
+    arr = TColGeom_Array2OfBezierSurface(1, nu, 1, nv)
+    conv.Patches(arr)
+    cp = np.empty((nu, nv, 4, 4, 3))
+    for i in range(nu):
+        for j in range(nv):
+            bz = arr.Value(i + 1, j + 1)
+            bz.Increase(3, 3)  # degree elevation: exact
+            cp[i, j] = [[bz.Pole(a + 1, b + 1).Coord() for b in range(4)] for a in range(4)]
+    ug = np.array([uk.Value(i + 1) for i in range(nu + 1)])
+    vg = np.array([vk.Value(j + 1) for j in range(nv + 1)])
+    return cp, ug, vg
+
+
+def plane_patch(ad, bounds):
+    """One flat bicubic patch over ``bounds``: control points at the thirds, exact."""
+    u0, u1, v0, v1 = bounds
+    ug = np.array([u0, u1])
+    vg = np.array([v0, v1])
+    pts = eval_grid(ad, np.linspace(u0, u1, 4), np.linspace(v0, v1, 4))
+    return pts[None, None], ug, vg
+
+
+def _knots_of(ad, direction):
+    """Parameter values where the surface is only piecewise smooth (knots), per direction.
+
+    Direction 0 is u, 1 is v.  B-spline surfaces give their knots; revolutions (v) and
+    extrusions (u) those of their basis curve; offsets those of their basis surface.
+    """
+    typ = ad.GetType()
+    try:
+        if typ == GeomAbs_BSplineSurface:
+            bs = ad.BSpline()
+            n = bs.NbUKnots() if direction == 0 else bs.NbVKnots()
+            get = bs.UKnot if direction == 0 else bs.VKnot
+            return [get(i) for i in range(1, n + 1)]
+        if typ == GeomAbs_SurfaceOfRevolution and direction == 1 or \
+                typ == GeomAbs_SurfaceOfExtrusion and direction == 0:
+            c = ad.BasisCurve()
+            if c.GetType() == GeomAbs_BSplineCurve:
+                b = c.BSpline()
+                return [b.Knot(i) for i in range(1, b.NbKnots() + 1)]
+            return []
+        if typ == GeomAbs_OffsetSurface:
+            return _knots_of(ad.BasisSurface(), direction)
+    except Exception:  # a basis OCCT cannot hand out: no breakpoints, the fit still works
+        return []
+    return []
+
+
+def _initial_counts(ad, breaks, direction):
+    """Cells per breakpoint interval to start from: 8 per period in periodic directions."""
+    periodic = ad.IsUPeriodic() if direction == 0 else ad.IsVPeriodic()
+    lengths = np.diff(breaks)
+    if periodic:
+        period = ad.UPeriod() if direction == 0 else ad.VPeriod()
+        return np.maximum(1, np.ceil(8.0 * lengths / period)).astype(np.int64)
+    return np.ones(len(lengths), dtype=np.int64)
+
+
+def _refine_counts(counts, breaks_nodes_owner, demand, target):
+    """New counts per interval from each cell's error demand (4th-order convergence)."""
+    new = counts.copy()
+    for k in range(len(counts)):
+        d = demand[breaks_nodes_owner == k].max()
+        if d > target:
+            f = (d / target) ** 0.25 * 1.1
+            new[k] = max(counts[k] + 1, int(math.ceil(counts[k] * min(f, 16.0))))
+    return new
+
+
+def hermite_fit(ad, bounds, tol, snap):
+    """Bicubic Hermite fit of a surface over ``bounds`` to the tolerance ``tol``.
+
+    The grid is a tensor grid whose lines include the surface's knots; each knot interval
+    is split uniformly, separately in u and v.  After every round the error is measured on
+    :data:`FIT_SAMPLES` in every patch: along the patch edges it is the 1D Hermite error of
+    one direction only, which says which direction needs more cells; the interior error
+    is split between the directions in proportion.  Cells shrink like (target/error)^(1/4).
+
+    Returns
+    -------
+    cp : (nu, nv, 4, 4, 3) float
+    ug, vg : grid nodes
+    err : float
+        Largest measured error (mm).
+    converged : bool
+    """
+    target = tolerances.FIT_TARGET_FRACTION * tol
+    breaks = [merge_breaks(bounds[0], bounds[1], _knots_of(ad, 0), tolerances.KNOT_MERGE_REL),
+              merge_breaks(bounds[2], bounds[3], _knots_of(ad, 1), tolerances.KNOT_MERGE_REL)]
+    counts = [_initial_counts(ad, breaks[0], 0), _initial_counts(ad, breaks[1], 1)]
+    best = None
+    for _ in range(MAX_FIT_ROUNDS):
+        ug, vg = grid_nodes(breaks[0], counts[0]), grid_nodes(breaks[1], counts[1])
+        S, Su, Sv, Suv = eval_grid_d2(ad, ug, vg)
+        cp = snap_patch_grid(hermite_patches(S, Su, Sv, Suv, ug, vg), snap)
+        e = patch_errors(cp, ug, vg, ad)
+        err = float(e.max())
+        best = (cp, ug, vg, err)
+        if err <= target:
+            return cp, ug, vg, err, True
+        # which direction: edges t = 0, 1 carry u-error only, s = 0, 1 v-error only
+        eu = np.maximum(e[:, :, :, 0].max(axis=2), e[:, :, :, -1].max(axis=2))
+        ev = np.maximum(e[:, :, 0, :].max(axis=2), e[:, :, -1, :].max(axis=2))
+        tot = e.max(axis=(2, 3))
+        both = eu + ev
+        share = np.where(both > 0.0, eu / np.where(both > 0.0, both, 1.0), 0.5)
+        demand_u = np.maximum(eu, tot * share).max(axis=1)        # per u-cell
+        demand_v = np.maximum(ev, tot * (1.0 - share)).max(axis=0)  # per v-cell
+        owner_u = np.repeat(np.arange(len(counts[0])), counts[0])
+        owner_v = np.repeat(np.arange(len(counts[1])), counts[1])
+        new_u = _refine_counts(counts[0], owner_u, demand_u, target / 2.0)
+        new_v = _refine_counts(counts[1], owner_v, demand_v, target / 2.0)
+        if np.array_equal(new_u, counts[0]) and np.array_equal(new_v, counts[1]):
+            # error not attributable to a direction (should not happen): refine both
+            new_u, new_v = counts[0] * 2, counts[1] * 2
+        if new_u.sum() * new_v.sum() > MAX_PATCHES_PER_FACE:
+            break
+        counts = [new_u, new_v]
+    cp, ug, vg, err = best
+    return cp, ug, vg, err, False
+
+
+def face_uv_bounds(face, ad, loops):
+    """(umin, umax, vmin, vmax) of the face: OCCT's exact wire bounds united with the
+    sampled loops, clamped to the surface's own domain in non-periodic directions."""
+    try:
+        b = np.array(ShapeAnalysis.GetFaceUVBounds_s(face), dtype=float)
+    except Exception:
+        b = np.array(BRepTools.UVBounds_s(face), dtype=float)
+    if loops:
+        allp = np.concatenate(loops)
+        b = np.array([min(b[0], allp[:, 0].min()), max(b[1], allp[:, 0].max()),
+                      min(b[2], allp[:, 1].min()), max(b[3], allp[:, 1].max())])
+    s = BRep_Tool.Surface_s(face)
+    su0, su1, sv0, sv1 = s.Bounds()
+    inf = Precision.IsInfinite_s
+    if not ad.IsUPeriodic() and not (inf(su0) or inf(su1)):
+        b[0], b[1] = max(b[0], su0), min(b[1], su1)
+    if not ad.IsVPeriodic() and not (inf(sv0) or inf(sv1)):
+        b[2], b[3] = max(b[2], sv0), min(b[3], sv1)
+    return b
+
+
+def surface_evaluator(ad):
+    """Batch evaluation ``uv (n, 2) -> (n, 3)`` of the face's surface.
+
+    Planes use OCCT's own plane frame, ``S(u, v) = O + u X + v Y`` (what OCCT's ``Value``
+    computes), in numpy; every other surface calls OCCT per point.
+    """
+    if ad.GetType() == GeomAbs_Plane:
+        pos = ad.Plane().Position()
+        o = np.array(pos.Location().Coord())
+        x = np.array(pos.XDirection().Coord())
+        y = np.array(pos.YDirection().Coord())
+        return lambda uv: o + uv[:, :1] * x + uv[:, 1:2] * y
+    return lambda uv: eval_points(ad, uv[:, 0], uv[:, 1])
+
+
+def _pcurve_points(c2d, t):
+    return np.array([c2d.Value(x).Coord() for x in t.tolist()], dtype=np.float64).reshape(-1, 2)
+
+
+def sample_pcurve(c2d, surf, t0, t1, chord_tol, linear):
+    """Points of a pcurve from t0 to t1 (either order), uniform in t, dense enough that
+    every chord, mapped to 3D, stays within ``chord_tol`` of the curve.
+
+    The chord error of a smooth curve sampled with n uniform segments falls like 1/n^2:
+    n is derived from the error measured at a coarse sampling, then the error of the
+    chosen sampling is measured again (midpoint of every chord: 3D distance between the
+    surface point of the curve and that of the chord) and n raised until it holds.
+
+    Returns
+    -------
+    (n+1, 2) float
+    """
+    if linear:  # a straight pcurve is its own chord in (u, v)
+        return _pcurve_points(c2d, np.array([t0, t1]))
+    n = 8
+    for _ in range(8):
+        t = np.linspace(t0, t1, n + 1)
+        pts = _pcurve_points(c2d, t)
+        mid_curve = surf(_pcurve_points(c2d, 0.5 * (t[:-1] + t[1:])))
+        mid_chord = surf(0.5 * (pts[:-1] + pts[1:]))
+        err = float(np.linalg.norm(mid_curve - mid_chord, axis=1).max())
+        if err <= chord_tol or n >= MAX_TRIM_SEGMENTS:
+            return pts
+        n = min(MAX_TRIM_SEGMENTS, max(2 * n, int(math.ceil(n * math.sqrt(err / chord_tol) * 1.1))))
+    return pts
+
+
+def face_loops(face, ad, chord_tol):
+    """Boundary loops of a face in (u, v), outer first, each closed (first == last point).
+
+    Every wire is walked with BRepTools_WireExplorer (edge order), each edge's pcurve in
+    the edge's orientation (seam edges get the pcurve of their side, degenerate edges at
+    poles their line in (u, v)), sampled to the chord tolerance in 3D.
+
+    Returns
+    -------
+    loops : list of (n, 2) float
+    gaps : float
+        Largest (u, v) gap between consecutive edges, mapped to 3D (mm).
+    """
+    outer = BRepTools.OuterWire_s(face)
+    wires = []
+    exp = TopExp_Explorer(face, TopAbs_WIRE)
+    while exp.More():
+        w = TopoDS.Wire_s(exp.Current())
+        if not outer.IsNull() and w.IsSame(outer):
+            wires.insert(0, w)
+        else:
+            wires.append(w)
+        exp.Next()
+    loops, gap = [], 0.0
+    surf = surface_evaluator(ad)
+    for w in wires:
+        pts = []
+        we = BRepTools_WireExplorer(w, face)
+        while we.More():
+            e = we.Current()
+            c2d = BRepAdaptor_Curve2d(e, face)
+            t0, t1 = c2d.FirstParameter(), c2d.LastParameter()
+            if e.Orientation() == TopAbs_REVERSED:
+                t0, t1 = t1, t0
+            seg = sample_pcurve(c2d, surf, t0, t1, chord_tol, c2d.GetType() == GeomAbs_Line)
+            if pts:
+                gap = max(gap, float(np.linalg.norm(np.diff(surf(np.array([pts[-1], seg[0]])),
+                                                            axis=0))))
+            pts.extend(seg)
+            we.Next()
+        if len(pts) < 3:
+            continue
+        arr = np.array(pts, dtype=np.float64)
+        if not np.array_equal(arr[0], arr[-1]):
+            gap = max(gap, float(np.linalg.norm(np.diff(surf(arr[[-1, 0]]), axis=0))))
+            arr = np.vstack([arr, arr[:1]])
+        loops.append(arr)
+    return loops, gap
+
+
+def face_patches(face, tol, snap=None):
+    """Convert one OCCT face (location applied) to bicubic patches and trim loops.
+
+    Parameters
+    ----------
+    face : TopoDS_Face
+    tol : float
+        Absolute fit tolerance (mm).
+    snap : float, optional
+        Seam / degenerate-edge closing distance (default ``SEAM_SNAP_FRACTION * tol``).
+
+    Returns
+    -------
+    dict with keys ``surface_type`` (str), ``bounds`` (4,), ``loops`` (list of (n, 2)),
+    ``cp`` (nu, nv, 4, 4, 3), ``ug`` (nu+1,), ``vg`` (nv+1,), ``fit_error`` (float),
+    ``exact`` (bool), ``converged`` (bool), ``loop_gap`` (float, mm).
+    """
+    if snap is None:
+        snap = tolerances.SEAM_SNAP_FRACTION * tol
+    ad = BRepAdaptor_Surface(face, False)
+    typ = SURFACE_TYPES.get(ad.GetType(), "other")
+    loops, gap = face_loops(face, ad, tolerances.TRIM_CHORD_FRACTION * tol)
+    bounds = face_uv_bounds(face, ad, loops)
+    if not np.all(np.isfinite(bounds)) or any(Precision.IsInfinite_s(float(b)) for b in bounds) or \
+            bounds[1] <= bounds[0] or bounds[3] <= bounds[2]:
+        raise ValueError(f"{typ} face without finite (u, v) bounds {bounds.tolist()}")
+    if not loops:  # natural bounds: the whole (u, v) box
+        u0, u1, v0, v1 = bounds
+        loops = [np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1], [u0, v0]])]
+    exact, converged = False, True
+    if typ == "plane":
+        cp, ug, vg = plane_patch(ad, bounds)
+        exact = True
+    else:
+        bs = _polynomial_bspline(ad)
+        if bs is not None:
+            cp, ug, vg = exact_bspline_patches(bs, bounds)
+            exact = True
+    if exact:
+        snap_patch_grid(cp, snap)
+        err = float(patch_errors(cp, ug, vg, ad).max())
+    else:
+        cp, ug, vg, err, converged = hermite_fit(ad, bounds, tol, snap)
+    return dict(surface_type=typ, bounds=bounds, loops=loops, cp=cp, ug=ug, vg=vg,
+                fit_error=err, exact=exact, converged=converged, loop_gap=gap)
+
+
+# --------------------------------------------------------------------------------------
+# Trim classification
+# --------------------------------------------------------------------------------------
+
+def trim_arrays(faces):
+    """Index the loop segments of ``faces`` for :func:`contains_kernel`.
+
+    The segments of a face are sorted into ``nb`` horizontal bins of equal height over
+    the face's v-range; a segment is listed in every bin its v-extent touches, so the
+    segments that can cross the line ``v = y`` are all in the bin holding y.
+
+    Returns
+    -------
+    seg : (S, 4) float
+        Segments ``(u_a, v_a, u_b, v_b)`` of all loops.
+    face_bins : (F, 3) float
+        ``(v0, h, nb)`` of the face's bins (v0 = lowest v, h = bin height).
+    face_bin_ptr : (F+1,) int
+        The bins of face f are ``face_bin_ptr[f] .. face_bin_ptr[f+1]-1``.
+    bin_ptr : (B+1,) int
+        Bin b lists ``bin_seg[bin_ptr[b] : bin_ptr[b+1]]``.
+    bin_seg : (M,) int
+        Segment indices into ``seg``.
+    uv_scale : (F, 2) float
+    """
+    segs, face_bins, face_bin_ptr, bin_ptr, bin_seg = [], [], [0], [0], []
+    n_seg = 0
+    for f in faces:
+        fs = np.concatenate([np.hstack([lp[:-1], lp[1:]]) for lp in f.loops]) \
+            if f.loops else np.zeros((0, 4))
+        lo = np.minimum(fs[:, 1], fs[:, 3])
+        hi = np.maximum(fs[:, 1], fs[:, 3])
+        v0 = float(lo.min()) if len(fs) else 0.0
+        v1 = float(hi.max()) if len(fs) else 0.0
+        nb = int(min(MAX_TRIM_BINS, max(1, len(fs) // TRIM_SEGMENTS_PER_BIN)))
+        h = (v1 - v0) / nb if v1 > v0 else 1.0
+        k0 = np.clip(np.floor((lo - v0) / h), 0, nb - 1).astype(np.int64)
+        k1 = np.clip(np.floor((hi - v0) / h), 0, nb - 1).astype(np.int64)
+        # segment i goes into bins k0[i] .. k1[i]
+        reps = k1 - k0 + 1
+        seg_ids = np.repeat(np.arange(len(fs)), reps)
+        offset_in_run = np.arange(reps.sum()) - np.repeat(np.cumsum(reps) - reps, reps)
+        bins = np.repeat(k0, reps) + offset_in_run
+        order = np.argsort(bins, kind="stable")
+        counts = np.bincount(bins, minlength=nb)
+        bin_seg.append(seg_ids[order] + n_seg)
+        bin_ptr.extend((bin_ptr[-1] + np.cumsum(counts)).tolist())
+        face_bins.append((v0, h, nb))
+        face_bin_ptr.append(face_bin_ptr[-1] + nb)
+        segs.append(fs)
+        n_seg += len(fs)
+    return (np.concatenate(segs).astype(np.float64) if segs else np.zeros((0, 4)),
+            np.array(face_bins, np.float64).reshape(-1, 3),
+            np.array(face_bin_ptr, np.int64), np.array(bin_ptr, np.int64),
+            np.concatenate(bin_seg).astype(np.int64) if bin_seg else np.zeros(0, np.int64),
+            np.array([f.uv_scale for f in faces], np.float64).reshape(-1, 2))
+
+
+@njit(cache=True, nogil=True)
+def contains_kernel(face_ids, u, v, seg, face_bins, face_bin_ptr, bin_ptr, bin_seg,
+                    band_uv, out):
+    """Even-odd point-in-loops test with a boundary band (compiled).
+
+    A query is inside when the ray from (u, v) towards +u crosses its face's loops an odd
+    number of times (half-open rule in v), or when it lies within the band of a loop:
+    distance < 1 after dividing u by ``band_uv[f, 0]`` and v by ``band_uv[f, 1]``.
+    Only the segments of the v-bins concerned are visited (see :func:`trim_arrays`).
+
+    Parameters
+    ----------
+    face_ids : (n,) int
+        Negative: an untrimmed patch, always inside.
+    u, v : (n,) float
+    seg, face_bins, face_bin_ptr, bin_ptr, bin_seg
+        From :func:`trim_arrays`.
+    band_uv : (F, 2) float
+        Band half-width in u and v per face; 0 switches the band off.
+    out : (n,) bool
+        Written.
+    """
+    nf = face_bin_ptr.shape[0] - 1
+    for k in range(face_ids.shape[0]):
+        f = face_ids[k]
+        if f < 0:
+            out[k] = True
+            continue
+        if f >= nf:
+            out[k] = False
+            continue
+        x = u[k]
+        y = v[k]
+        v0 = face_bins[f, 0]
+        h = face_bins[f, 1]
+        nb = int(face_bins[f, 2])
+        first = face_bin_ptr[f]
+        # crossings: the bin holding y (none if y is outside the loops' v-range)
+        inside = False
+        kb = int(math.floor((y - v0) / h))
+        if 0 <= kb < nb:
+            b = first + kb
+            for q in range(bin_ptr[b], bin_ptr[b + 1]):
+                i = bin_seg[q]
+                ay = seg[i, 1]
+                by = seg[i, 3]
+                if (ay > y) != (by > y):
+                    ax = seg[i, 0]
+                    xi = ax + (y - ay) * (seg[i, 2] - ax) / (by - ay)
+                    if x < xi:
+                        inside = not inside
+        if inside:
+            out[k] = True
+            continue
+        # boundary band: the bins within bv of y
+        bu = band_uv[f, 0]
+        bv = band_uv[f, 1]
+        near = False
+        if bu > 0.0 and bv > 0.0:
+            k0 = max(0, int(math.floor((y - bv - v0) / h)))
+            k1 = min(nb - 1, int(math.floor((y + bv - v0) / h)))
+            for kk in range(k0, k1 + 1):
+                b = first + kk
+                for q in range(bin_ptr[b], bin_ptr[b + 1]):
+                    i = bin_seg[q]
+                    ax = seg[i, 0]
+                    ay = seg[i, 1]
+                    px = (x - ax) / bu
+                    py = (y - ay) / bv
+                    dx = (seg[i, 2] - ax) / bu
+                    dy = (seg[i, 3] - ay) / bv
+                    dd = dx * dx + dy * dy
+                    w = 0.0
+                    if dd > 0.0:
+                        w = (px * dx + py * dy) / dd
+                        w = min(1.0, max(0.0, w))
+                    qx = px - w * dx
+                    qy = py - w * dy
+                    if qx * qx + qy * qy < 1.0:
+                        near = True
+                        break
+                if near:
+                    break
+        out[k] = near
+
+
+# --------------------------------------------------------------------------------------
+# Reading STEP
+# --------------------------------------------------------------------------------------
+
+def _one_line(msg) -> str:
+    return " ".join(str(msg).split())
+
+
+def check_step_file(path: str) -> None:
+    """Existence, readability, ISO-10303-21 header and END-ISO-10303-21 trailer."""
+    if not os.path.exists(path):
+        raise CadImportError(f"{path}: file not found")
+    if os.path.isdir(path):
+        raise CadImportError(f"{path}: is a directory, not a STEP file")
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+            fh.seek(max(0, size - 4096))
+            tail = fh.read()
+    except OSError as exc:
+        raise CadImportError(f"{path}: cannot read the file ({_one_line(exc)})") from None
+    if size == 0:
+        raise CadImportError(f"{path}: empty file, not a STEP file")
+    if b"ISO-10303-21" not in head[:1024].upper():
+        raise CadImportError(f"{path}: not a STEP file (no ISO-10303-21 header)")
+    if b"END-ISO-10303-21" not in tail.upper():
+        raise CadImportError(f"{path}: truncated STEP file (no END-ISO-10303-21 trailer, "
+                             f"{size} bytes)")
+
+
+_UNIT_NAMES = {"MILLIMETRE": "millimetre", "MILLIMETER": "millimetre", "MM": "millimetre",
+               "METRE": "metre", "METER": "metre", "M": "metre", "INCH": "inch",
+               "IN": "inch", "FOOT": "foot", "FT": "foot", "CENTIMETRE": "centimetre",
+               "CENTIMETER": "centimetre", "CM": "centimetre", "MICROMETRE": "micrometre",
+               "MICROMETER": "micrometre", "MICRON": "micrometre", "UM": "micrometre",
+               "KILOMETRE": "kilometre", "KILOMETER": "kilometre", "KM": "kilometre",
+               "MILE": "mile", "NANOMETRE": "nanometre", "NANOMETER": "nanometre"}
+
+
+def _file_unit(reader):
+    """Length unit(s) the file declares, normalised ('inch', 'metre', 'millimetre')."""
+    lengths, angles, solid_angles = (TColStd_SequenceOfAsciiString() for _ in range(3))
+    reader.FileUnits(lengths, angles, solid_angles)
+    names = []
+    for i in range(1, lengths.Length() + 1):
+        raw = lengths.Value(i).ToCString().strip().strip(".")
+        name = _UNIT_NAMES.get(raw.upper(), raw.lower())
+        if name and name not in names:
+            names.append(name)
+    return names
+
+
+def _label_name(label) -> str:
+    attr = TDataStd_Name()
+    if label.FindAttribute(TDataStd_Name.GetID_s(), attr):
+        return _one_line(attr.Get().ToExtString())
+    return ""
+
+
+@dataclass
+class _SolidItem:
+    name: str
+    path: str
+    shape: object  # TopoDS_Solid, location applied
+    note: str = ""
+
+
+def _leaves(st, label, loc, prefix, out):
+    """Walk an XCAF assembly: (path names, label, accumulated location) per simple shape."""
+    name = _label_name(label) or "unnamed"
+    if st.IsAssembly_s(label):
+        comps = TDF_LabelSequence()
+        st.GetComponents_s(label, comps, False)
+        for i in range(1, comps.Length() + 1):
+            comp = comps.Value(i)
+            ref = TDF_Label()
+            if not st.GetReferredShape_s(comp, ref):
+                continue
+            _leaves(st, ref, loc.Multiplied(st.GetLocation_s(comp)), prefix + [name], out)
+    elif st.IsSimpleShape_s(label):
+        out.append((prefix + [name], label, loc))
+
+
+def _explore(shape, what, avoid=None):
+    exp = TopExp_Explorer(shape, what) if avoid is None else TopExp_Explorer(shape, what, avoid)
+    while exp.More():
+        yield exp.Current()
+        exp.Next()
+
+
+def _shell_as_solid(shell):
+    """A solid from a closed shell, oriented outward."""
+    mk = BRepBuilderAPI_MakeSolid(TopoDS.Shell_s(shell))
+    solid = mk.Solid()
+    BRepLib.OrientClosedSolid_s(solid)
+    return solid
+
+
+def _count(shape, what) -> int:
+    return sum(1 for _ in _explore(shape, what))
+
+
+def collect_solids(st, roots, warnings):
+    """Solids (with names and paths) of the XCAF free shapes ``roots``.
+
+    Closed shells outside solids become solids (with a note); open shells, free faces and
+    solids whose shell is open are skipped with a warning.
+    """
+    leaves = []
+    for i in range(1, roots.Length() + 1):
+        _leaves(st, roots.Value(i), TopLoc_Location(), [], leaves)
+    items, seen_paths = [], {}
+    for names, label, loc in leaves:
+        proto = st.GetShape_s(label)
+        base = "/".join(names)
+        found = []
+        for s in _explore(proto, TopAbs_SOLID):
+            sub = TDF_Label()
+            own = _label_name(sub) if st.FindSubShape(label, s, sub) else ""
+            found.append((own or names[-1], s.Moved(loc), ""))
+        for sh in _explore(proto, TopAbs_SHELL, TopAbs_SOLID):
+            nf = _count(sh, TopAbs_FACE)
+            if BRep_Tool.IsClosed_s(sh):
+                found.append((names[-1], _shell_as_solid(sh).Moved(loc),
+                              "closed shell treated as a solid"))
+            else:
+                warnings.append(f"{base}: skipped an open shell of {nf} face(s) "
+                                "(free surfaces, not a solid)")
+        free = _count_free_faces(proto)
+        if free:
+            warnings.append(f"{base}: skipped {free} free face(s) (free surfaces, not a solid)")
+        for k, (name, solid, note) in enumerate(found):
+            path = base if len(found) == 1 else f"{base}[{k}]"
+            n = seen_paths.get(path, 0) + 1
+            seen_paths[path] = n
+            items.append(_SolidItem(name, path if n == 1 else f"{path}#{n}", solid, note))
+    return items
+
+
+def _count_free_faces(shape) -> int:
+    return sum(1 for _ in _explore(shape, TopAbs_FACE, TopAbs_SHELL))
+
+
+def _solid_is_closed(solid) -> bool:
+    return all(BRep_Tool.IsClosed_s(sh) for sh in _explore(solid, TopAbs_SHELL))
+
+
+def _inside_out(solid) -> bool:
+    """OCCT's standard test: the point at infinity classifies as IN."""
+    cls = BRepClass3d_SolidClassifier(solid)
+    cls.PerformInfinitePoint(0.0)
+    return cls.State() == TopAbs_IN
+
+
+def read_step(path: str):
+    """OCCT reading of ``path`` into an XCAF document.
+
+    Returns
+    -------
+    (shape tool, free shape labels, file units (list of str), document)
+    """
+    doc = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
+    # the document works in mm: OCCT scales the file's unit to it on transfer
+    XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 1.0, UnitsMethods_LengthUnit_Millimeter)
+    reader = STEPCAFControl_Reader()
+    reader.SetNameMode(True)
+    reader.SetColorMode(False)
+    reader.SetLayerMode(False)
+    status = reader.ReadFile(path)
+    if status != IFSelect_RetDone:
+        raise CadImportError(f"{path}: OCCT cannot parse the STEP file ({status.name})")
+    units = _file_unit(reader.Reader())
+    if not reader.Transfer(doc):
+        raise CadImportError(f"{path}: OCCT could not transfer any shape from the file")
+    st = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    roots = TDF_LabelSequence()
+    st.GetFreeShapes(roots)
+    return st, roots, units, doc
+
+
+def _bbox_corners(shapes):
+    box = Bnd_Box()
+    for s in shapes:
+        BRepBndLib.AddOptimal_s(s, box, False, False)
+    if box.IsVoid():
+        return np.zeros((1, 3))
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    return np.array([[x0, y0, z0], [x1, y1, z1]])
+
+
+def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERANCE_REL):
+    """Read a STEP file into solids, faces, trim loops and bicubic patches (mm).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    tolerance : float, optional
+        Absolute fit tolerance in mm.  Default: ``relative_tolerance * length scale``
+        (bounding-box diagonal of all solids).
+    relative_tolerance : float
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    CadImportError
+        Missing, unreadable, non-STEP or truncated file, or no solid in it; the message is
+        one line naming the file.  The file is only read, never written.
+    """
+    t_start = time.perf_counter()
+    path = os.fspath(path)
+    check_step_file(path)
+    warnings = []
+    try:
+        st, roots, units, _doc = read_step(path)
+        items = collect_solids(st, roots, warnings)
+    except CadImportError:
+        raise
+    except Exception as exc:  # OCCT failures must not leak as other exception types
+        raise CadImportError(f"{path}: OCCT failed while reading "
+                             f"({type(exc).__name__}: {_one_line(exc)})") from None
+    file_unit = units[0] if units else "unknown"
+    if len(units) > 1:
+        warnings.append(f"file declares several length units {units}; all converted to mm")
+    good = []
+    for it in items:
+        if not _solid_is_closed(it.shape):
+            warnings.append(f"{it.path}: skipped a solid whose shell is open (free edges)")
+        else:
+            good.append(it)
+    if not good:
+        what = "; ".join(warnings) if warnings else "the file holds no shape"
+        raise CadImportError(f"{path}: no closed solid in the file ({_one_line(what)})")
+
+    scale = length_scale(_bbox_corners([it.shape for it in good]))
+    tol = float(tolerance) if tolerance is not None else float(relative_tolerance * scale)
+    if not (tol > 0.0 and math.isfinite(tol)):
+        raise CadImportError(f"{path}: fit tolerance must be positive, got {tol}")
+
+    solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
+    for it in good:
+        try:
+            conv = _convert_solid(it, tol)
+        except Exception as exc:
+            warnings.append(f"{it.path}: skipped, a face failed to convert "
+                            f"({type(exc).__name__}: {_one_line(exc)})")
+            continue
+        s_index = len(solids)
+        first = len(faces)
+        if conv["inverted"]:
+            it.note = "; ".join(n for n in (it.note, "inside-out solid: orientation reversed")
+                                if n)
+        start = sum(len(p) for p in sets)
+        for k, (fd, face, sign) in enumerate(conv["faces"]):
+            cp, ug, vg = fd["cp"], fd["ug"], fd["vg"]
+            nu, nv = cp.shape[:2]
+            n = nu * nv
+            pm = np.empty((nu, nv, 4))
+            pm[:, :, 0] = ug[:-1, None]
+            pm[:, :, 1] = ug[1:, None]
+            pm[:, :, 2] = vg[None, :-1]
+            pm[:, :, 3] = vg[None, 1:]
+            pm = pm.reshape(n, 4)
+            cpf = cp.reshape(n, 4, 4, 3)
+            f_index = first + k
+            sets.append(PatchSet(cpf, np.full(n, s_index), np.full(n, f_index),
+                                 np.full(n, sign, np.int8), pm))
+            faces.append(Face(f_index, s_index, fd["surface_type"], fd["reversed"],
+                              fd["bounds"], fd["loops"], fd["fit_error"], fd["exact"],
+                              slice(start, start + n), (nu, nv), net_uv_scale(cpf, pm)))
+            occt_faces.append(face)
+            start += n
+            if not fd["converged"]:
+                warnings.append(f"{it.path}: face {f_index} ({fd['surface_type']}) reached "
+                                f"fit error {fd['fit_error']:.3g} mm > target "
+                                f"{tolerances.FIT_TARGET_FRACTION * tol:.3g} mm "
+                                f"(patch limit {MAX_PATCHES_PER_FACE})")
+            if fd["loop_gap"] > tol:
+                warnings.append(f"{it.path}: face {f_index} trim loop has a gap of "
+                                f"{fd['loop_gap']:.3g} mm between edges")
+        solids.append(Solid(s_index, it.name, it.path, it.note,
+                            np.arange(first, len(faces))))
+        occt_solids.append(it.shape)
+    if not solids:
+        raise CadImportError(f"{path}: no solid could be converted "
+                             f"({_one_line('; '.join(warnings))})")
+    return Model(path=path, file_unit=file_unit, unit="mm", tolerance=tol, solids=solids,
+                 faces=faces, patches=PatchSet.concatenate(sets), warnings=warnings,
+                 seconds=time.perf_counter() - t_start, length_scale=scale,
+                 _occt_faces=occt_faces, _occt_solids=occt_solids)
+
+
+def _convert_solid(item, tol):
+    """Faces of one solid as (face data, OCCT face, patch sign).
+
+    A solid that is inside out (OCCT's infinite-point test says IN) is reversed first,
+    so that every face's orientation, and with it the patch sign, points out of the
+    material; ``item.shape`` is replaced by the reversed solid.
+    """
+    solid = item.shape
+    inverted = _inside_out(solid)
+    if inverted:
+        solid = TopoDS.Solid_s(solid.Reversed())
+        item.shape = solid
+    out = []
+    for f in _explore(solid, TopAbs_FACE):
+        face = TopoDS.Face_s(f)
+        ori = face.Orientation()
+        if ori not in (TopAbs_FORWARD, TopAbs_REVERSED):
+            continue  # INTERNAL / EXTERNAL faces bound no volume
+        fd = face_patches(face, tol)
+        fd["reversed"] = ori == TopAbs_REVERSED
+        out.append((fd, face, -1 if fd["reversed"] else 1))
+    if not out:
+        raise ValueError("solid without faces")
+    return {"faces": out, "inverted": inverted}

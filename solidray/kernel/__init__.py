@@ -1,0 +1,51 @@
+"""The ray/patch chip of Pulleyblank and Kapenga, in software.
+
+The chip finds where a ray meets a bicubic Bezier patch by subdividing the patch into
+quadrants (additions and halvings only), testing the ray against the axis-aligned box of
+each quadrant's control points, and going on depth-first with an explicit stack until a
+hit subpatch is smaller than the accuracy requirement or the maximum depth D is reached.
+Such a hit subpatch is a *result*.  In all-intersections mode every result is reported;
+in nearest mode subpatches entered beyond the current nearest result's box are dropped
+and the children are searched near-first.
+
+Datapath and rounding model
+---------------------------
+The host prescales each ray/patch pair (:func:`_chip.prescale`): the control points are
+moved into the chip's frame (world axes, or the ray's own orthonormal frame), the origin
+goes to the patch's minimum box corner, a power of two ``s`` brings the largest extent into
+[1/2, 1), and each coordinate becomes an L-bit unsigned fixed-point number.  The software
+datapath keeps ``G = 48 - L`` guard bits below those L bits, so values are integers in
+units of ``2**-(L+G)`` of the scaled box (a *grid unit*; ``unit`` grid units per world
+length).  Five roundings happen, each bounded:
+
+1. Frame change, in float64: ``|p_computed - p_exact| <= gamma_8 ||P - o||_1`` per
+   coordinate, ``pre`` grid units (rounded up, plus one).
+2. Quantization rounds *down*: ``0 <= exact - q < 2**G``.
+3. Subdivision: every halving ``(a + b) >> 1`` truncates.  In one curve split the three
+   de Casteljau levels lose at most 1/2, 1 and 3/2 units; errors already present are
+   carried by convex combinations and do not grow.  A quadrant split is a split in u then
+   in v, so after d levels ``0 <= exact - computed <= E_d = 3 d`` units, always downwards.
+4. Stage stores (only with ``stages > 1``): control points stored back to L bits are
+   truncated, adding less than ``2**G`` each time.
+5. Moving the ray origin to its entry point on the patch's box: at most
+   ``2 u (|o| + t |d|)`` per coordinate, in the world frame only (it is exact in the ray
+   frame, where it moves the third coordinate alone).
+
+Because the roundings are one-sided, a subpatch's box is padded by ``pre`` (+ move)
+downwards and by ``pre + 2**G + E_d`` (+ stores, + move) upwards; the exact subpatch lies in
+the convex hull of its exact control points, hence in that padded box.  Each child box is
+clipped to its parent's, which keeps the guarantee and makes boxes nest.  The slab test
+widens every slab's t-interval by ``2 gamma_3`` relatively (pbrt-v4), and the world t is
+rounded outwards.  Together: **a true intersection of the float64 input patch is never
+lost**: the subpatch containing its (u, v) is hit at every level, so some result contains
+its (u, v) in its parameter box and its t in [t_in, t_out].  At L = 24 the padding is
+``2**-24 (1 + 2**-24 (3 D + ...))`` of the patch box, i.e. the quantization step itself.
+
+Entry points
+------------
+``KernelConfig`` (configuration) and the compiled pieces in ``_chip``; the host code that
+casts many rays against many patches is :func:`solidray.allhits.all_hits`.
+"""
+from .config import DATAPATH_BITS, FRAMES, MODES, KernelConfig
+
+__all__ = ["KernelConfig", "DATAPATH_BITS", "FRAMES", "MODES"]

@@ -1,0 +1,600 @@
+"""The chip's datapath as compiled free functions on raw arrays.
+
+Everything here is ``@njit`` and takes plain arrays and numbers: numba freezes globals,
+so tolerances and configuration arrive as arguments.  The public, checked interface is
+in :mod:`solidray.kernel.api`; the rounding model is documented in
+:mod:`solidray.kernel` (package docstring) and enforced by :func:`pad_table`.
+
+Array layouts
+-------------
+* control points in the chip: ``(3, 4, 4) int64``, coordinate-major, ``q[c, i_u, j_v]``;
+* the 7 x 7 grid of a split: ``(3, 7, 7) int64``; quadrant (a, b) is
+  ``grid[:, 3a:3a+4, 3b:3b+4]`` (a = upper half in u, b = upper half in v);
+* a box: ``(2, 3) float64``, rows lo and hi, in grid units (exact integers).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+JIT = dict(cache=True, nogil=True)
+
+# Stack entries beyond 3 D + 1 are never needed (each pop pushes at most 4 children).
+# Result rows: (iu, iv, depth, t_in, t_out, nx, ny, nz) split into an int and a float table.
+RES_INT = 3
+RES_FLT = 5
+
+
+@njit(**JIT)
+def ray_frame(d, frame):
+    """Right-handed orthonormal frame whose third row is the unit direction.
+
+    Parameters
+    ----------
+    d : (3,) float
+        Unit direction.
+    frame : (3, 3) float
+        Output, rows e1, e2, e3 with e1 x e2 = e3 = d.
+    """
+    # Compute a helper axis far from d (Duff et al. 2017, branchless ONB).
+    sign = 1.0 if d[2] >= 0.0 else -1.0
+    a = -1.0 / (sign + d[2])
+    b = d[0] * d[1] * a
+    frame[0, 0] = 1.0 + sign * d[0] * d[0] * a
+    frame[0, 1] = sign * b
+    frame[0, 2] = -sign * d[0]
+    frame[1, 0] = b
+    frame[1, 1] = sign + d[1] * d[1] * a
+    frame[1, 2] = -d[1]
+    frame[2, 0] = d[0]
+    frame[2, 1] = d[1]
+    frame[2, 2] = d[2]
+
+
+@njit(**JIT)
+def prescale(cp, origin, frame, bits, guard, q, p, m, mx):
+    """Move a patch into the chip's frame and quantize it to L-bit fixed point.
+
+    Parameters
+    ----------
+    cp : (4, 4, 3) float
+        World control points ``[i_u, j_v, xyz]``.
+    origin : (3,) float
+        World ray origin; it becomes the frame's origin before the box corner shift.
+    frame : (3, 3) float
+        Rows are the chip's axes in world coordinates (identity for the world frame).
+    bits, guard : int
+        L and G; the grid unit is ``2**-(L+G)`` of the power-of-two scaled box.
+    q : (3, 4, 4) int64
+        Output: ``floor((p - m) s 2**L) * 2**G`` with p the control points in the frame,
+        m their minimum corner, s the power of two putting the largest extent in [1/2, 1).
+    p : (4, 4, 3) float, m, mx : (3,) float
+        Scratch; ``m`` holds the minimum corner on return.
+
+    Returns
+    -------
+    unit : float
+        Grid units per world length unit, ``s 2**(L+G)``.
+    pre : float
+        Bound, in grid units, on the floating-point error of the frame change.
+    """
+    m[:] = np.inf
+    mx[:] = -np.inf
+    far = 0.0
+    # Change of frame, in float64
+    for i in range(4):
+        for j in range(4):
+            r0 = cp[i, j, 0] - origin[0]
+            r1 = cp[i, j, 1] - origin[1]
+            r2 = cp[i, j, 2] - origin[2]
+            n1 = abs(r0) + abs(r1) + abs(r2)
+            if n1 > far:
+                far = n1
+            for c in range(3):
+                v = frame[c, 0] * r0 + frame[c, 1] * r1 + frame[c, 2] * r2
+                p[i, j, c] = v
+                if v < m[c]:
+                    m[c] = v
+                if v > mx[c]:
+                    mx[c] = v
+    ext = 0.0
+    for c in range(3):
+        e = mx[c] - m[c]
+        if e > ext:
+            ext = e
+    # Choose the power-of-two scale: largest extent into [1/2, 1)
+    if ext == 0.0:
+        ext = max(far, 1.0)
+    expo = math.frexp(ext)[1]
+    scale_l = math.ldexp(1.0, bits - expo)  # s 2**L
+    one_g = np.int64(1) << guard
+    # Quantize: floor, so the chip's value never exceeds the true one
+    for i in range(4):
+        for j in range(4):
+            for c in range(3):
+                v = np.floor((p[i, j, c] - m[c]) * scale_l)
+                q[c, i, j] = np.int64(v) * one_g
+    unit = math.ldexp(scale_l, guard)
+    # Error of the frame change: r = cp - o (1 rounding), 3 products and 2 sums (gamma_3
+    # on |f||r|), the shift by m (1 rounding) and the frame's own non-orthogonality,
+    # itself a few ulps of each entry: gamma_8 * ||cp - o||_1 covers all of them.
+    u = 2.0 ** -53
+    g8 = 8.0 * u / (1.0 - 8.0 * u)
+    pre = np.ceil(g8 * far * unit) + 1.0
+    return unit, pre
+
+
+@njit(**JIT)
+def split_grid(q, g, h):
+    """Split a bicubic patch at u = v = 1/2 by adding and halving (de Casteljau).
+
+    Parameters
+    ----------
+    q : (3, 4, 4) int64
+    g : (3, 7, 7) int64
+        Output grid; quadrant (a, b) is ``g[:, 3a:3a+4, 3b:3b+4]``.
+    h : (7, 4) int64
+        Scratch.
+
+    Notes
+    -----
+    Every ``>> 1`` truncates: a result is the exact average of its (already rounded)
+    inputs minus 0 or 1/2 grid unit.  The three levels of one curve split therefore lose
+    at most 1/2, 1 and 3/2 units, always downwards; see the package docstring.
+    """
+    for c in range(3):
+        # Split along u: each column j of 4 points becomes 7
+        for j in range(4):
+            a = q[c, 0, j]
+            b = q[c, 1, j]
+            cc = q[c, 2, j]
+            d = q[c, 3, j]
+            ab = (a + b) >> 1
+            bc = (b + cc) >> 1
+            cd = (cc + d) >> 1
+            abc = (ab + bc) >> 1
+            bcd = (bc + cd) >> 1
+            h[0, j] = a
+            h[1, j] = ab
+            h[2, j] = abc
+            h[3, j] = (abc + bcd) >> 1
+            h[4, j] = bcd
+            h[5, j] = cd
+            h[6, j] = d
+        # Split along v: each of the 7 rows of 4 points becomes 7
+        for i in range(7):
+            a = h[i, 0]
+            b = h[i, 1]
+            cc = h[i, 2]
+            d = h[i, 3]
+            ab = (a + b) >> 1
+            bc = (b + cc) >> 1
+            cd = (cc + d) >> 1
+            abc = (ab + bc) >> 1
+            bcd = (bc + cd) >> 1
+            g[c, i, 0] = a
+            g[c, i, 1] = ab
+            g[c, i, 2] = abc
+            g[c, i, 3] = (abc + bcd) >> 1
+            g[c, i, 4] = bcd
+            g[c, i, 5] = cd
+            g[c, i, 6] = d
+
+
+@njit(**JIT)
+def quadrant_boxes(g, pad_lo, pad_hi, stack_b, sp, rows, boxes):
+    """Padded boxes of the four quadrants of a split grid, clipped to their parent's box.
+
+    The exact subpatch lies both in its padded box and in its parent's box, so clipping
+    keeps every true intersection and makes boxes nest (a child never pokes out of its
+    parent).  The minima and maxima are taken row by row over the two overlapping column
+    halves first, then over the rows of each quadrant: no branches, 264 min/max in all.
+
+    Parameters
+    ----------
+    g : (3, 7, 7) int64
+    pad_lo, pad_hi : float
+        Grid units subtracted from the minima and added to the maxima.
+    stack_b : (S, 3, 3) float
+        The stack's boxes; ``stack_b[sp, 0]`` and ``stack_b[sp, 1]`` are the parent's box.
+    rows : (2, 7, 2) int64
+        Scratch.
+    boxes : (4, 2, 3) float
+        Output: the box of quadrant (a, b) is ``boxes[2 a + b]``.
+    """
+    for c in range(3):
+        for i in range(7):
+            for b in range(2):
+                j0 = 3 * b
+                rows[0, i, b] = min(min(g[c, i, j0], g[c, i, j0 + 1]), min(g[c, i, j0 + 2], g[c, i, j0 + 3]))
+                rows[1, i, b] = max(max(g[c, i, j0], g[c, i, j0 + 1]), max(g[c, i, j0 + 2], g[c, i, j0 + 3]))
+        plo = stack_b[sp, 0, c]
+        phi = stack_b[sp, 1, c]
+        for a in range(2):
+            i0 = 3 * a
+            for b in range(2):
+                lo = min(min(rows[0, i0, b], rows[0, i0 + 1, b]), min(rows[0, i0 + 2, b], rows[0, i0 + 3, b]))
+                hi = max(max(rows[1, i0, b], rows[1, i0 + 1, b]), max(rows[1, i0 + 2, b], rows[1, i0 + 3, b]))
+                boxes[2 * a + b, 0, c] = max(float(lo) - pad_lo, plo)
+                boxes[2 * a + b, 1, c] = min(float(hi) + pad_hi, phi)
+
+
+@njit(**JIT)
+def slab(box, o, d, inv, widen):
+    """Ray/box slab test on the half-line ``o + t d``, t >= 0.
+
+    Parameters
+    ----------
+    box : (2, 3) float
+    o, d, inv : (3,) float
+        Origin, direction and componentwise ``1/d`` (0 where d is 0).
+    widen : float
+        Relative widening of each slab's t-interval, ``2 gamma_3`` (pbrt-v4): the
+        computed interval then contains the exact one.
+
+    Returns
+    -------
+    t_in, t_out : float
+        t_in > t_out means a miss.  A zero direction component is tested as an exact
+        interval check on the origin (its slab then spans all t): no 0 * inf NaN can occur.
+    """
+    t0 = 0.0
+    t1 = np.inf
+    inside = True
+    for c in range(3):
+        ta = (box[0, c] - o[c]) * inv[c]
+        tb = (box[1, c] - o[c]) * inv[c]
+        lo_t = min(ta, tb)
+        hi_t = max(ta, tb)
+        lo_t -= abs(lo_t) * widen
+        hi_t += abs(hi_t) * widen
+        flat = d[c] == 0.0
+        inside &= (not flat) | ((o[c] >= box[0, c]) & (o[c] <= box[1, c]))
+        t0 = t0 if flat else max(t0, lo_t)
+        t1 = t1 if flat else min(t1, hi_t)
+    if not inside:
+        return 1.0, 0.0
+    return t0, t1
+
+
+@njit(**JIT)
+def corner_normal(g, a, b, frame, out):
+    """Normal of quadrant (a, b) from its four corner control points (paper, Extensions).
+
+    The corners lie on the patch.  The diagonals' cross product ``(P33 - P00) x (P03 - P30)``
+    is twice ``dS/du x dS/dv`` for a planar parallelogram and stays non-zero when one edge
+    collapses (a sphere pole).  The result is rotated back to world axes and normalized;
+    a patch with all corners equal gets the zero vector.
+    """
+    i0 = 3 * a
+    j0 = 3 * b
+    a0 = float(g[0, i0 + 3, j0 + 3] - g[0, i0, j0])
+    a1 = float(g[1, i0 + 3, j0 + 3] - g[1, i0, j0])
+    a2 = float(g[2, i0 + 3, j0 + 3] - g[2, i0, j0])
+    b0 = float(g[0, i0, j0 + 3] - g[0, i0 + 3, j0])
+    b1 = float(g[1, i0, j0 + 3] - g[1, i0 + 3, j0])
+    b2 = float(g[2, i0, j0 + 3] - g[2, i0 + 3, j0])
+    n0 = a1 * b2 - a2 * b1
+    n1 = a2 * b0 - a0 * b2
+    n2 = a0 * b1 - a1 * b0
+    if n0 == 0.0 and n1 == 0.0 and n2 == 0.0:
+        # Both diagonals parallel: fall back to the sums of opposite edges
+        a0 = float(g[0, i0 + 3, j0] - g[0, i0, j0] + g[0, i0 + 3, j0 + 3] - g[0, i0, j0 + 3])
+        a1 = float(g[1, i0 + 3, j0] - g[1, i0, j0] + g[1, i0 + 3, j0 + 3] - g[1, i0, j0 + 3])
+        a2 = float(g[2, i0 + 3, j0] - g[2, i0, j0] + g[2, i0 + 3, j0 + 3] - g[2, i0, j0 + 3])
+        b0 = float(g[0, i0, j0 + 3] - g[0, i0, j0] + g[0, i0 + 3, j0 + 3] - g[0, i0 + 3, j0])
+        b1 = float(g[1, i0, j0 + 3] - g[1, i0, j0] + g[1, i0 + 3, j0 + 3] - g[1, i0 + 3, j0])
+        b2 = float(g[2, i0, j0 + 3] - g[2, i0, j0] + g[2, i0 + 3, j0 + 3] - g[2, i0 + 3, j0])
+        n0 = a1 * b2 - a2 * b1
+        n1 = a2 * b0 - a0 * b2
+        n2 = a0 * b1 - a1 * b0
+    # Back to world axes: frame rows are the chip axes
+    for k in range(3):
+        out[k] = frame[0, k] * n0 + frame[1, k] * n1 + frame[2, k] * n2
+    nn = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    if nn > 0.0:
+        for k in range(3):
+            out[k] /= nn
+
+
+@njit(**JIT)
+def pad_table(max_depth, guard, stage_length, stages, pre, pad_hi, store):
+    """Upward box padding per depth, in grid units: the rounding model's bound.
+
+    ``pad_hi[d] = pre + 2**G + E_d`` where ``2**G`` covers the floor in quantization and
+    ``E_d = 3 d + (stores before d) (2**G - 1)`` the truncations of d quadrant splits and
+    of the stage stores.  The downward padding is ``pre`` alone, since every rounding
+    in the datapath rounds down.
+
+    Parameters
+    ----------
+    pad_hi : (max_depth + 1,) float
+        Output.
+    store : (max_depth + 1,) bool
+        Output: depths at which a subpatch's control points are stored back to L bits.
+    """
+    store[:] = False
+    # Stage k (k = 1 .. N-1) starts from control points stored at depth k (Ds - 1): the
+    # chain of Ds subdivide-and-select stages regenerates every level up to the next store
+    step = stage_length - 1
+    for k in range(1, stages):
+        if 0 < k * step < max_depth:
+            store[k * step] = True
+    e = 0.0
+    one_g = float(np.int64(1) << guard)
+    for dd in range(max_depth + 1):
+        if dd > 0:
+            e += 3.0
+        if store[dd]:
+            e += one_g - 1.0
+        pad_hi[dd] = pre + one_g + e
+
+
+@njit(**JIT)
+def workspace(max_depth):
+    """Scratch arrays for :func:`intersect_pair`, allocated once per thread.
+
+    Returns a tuple: the stack (control points (S, 3, 4, 4) int64, (depth, iu, iv) (S, 3)
+    int64, box and t (S, 3, 3) float) with S = 3 D + 2, the split grid (3, 7, 7) and its
+    scratch (7, 4), the prescaled patch (3, 4, 4) and its float copy (4, 4, 3), the
+    per-depth padding (D + 1,) and stage stores (D + 1,), and small float scratch.
+    """
+    s = 3 * max_depth + 2
+    return (np.empty((s, 3, 4, 4), np.int64), np.empty((s, 3), np.int64), np.empty((s, 3, 3)),
+            np.empty((3, 7, 7), np.int64), np.empty((7, 4), np.int64),
+            np.empty((3, 4, 4), np.int64), np.empty((4, 4, 3)),
+            np.empty(max_depth + 1), np.zeros(max_depth + 1, np.bool_),
+            np.empty((12, 3)), np.empty((4, 2, 3)), np.empty((4, 3)), np.empty(4, np.int64),
+            np.empty((3, 3)), np.empty((2, 7, 2), np.int64))
+
+
+@njit(**JIT)
+def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid, nearest,
+           frame, ws, res_i, res_f):
+    """Depth-first subdivision search of one ray against one prescaled patch.
+
+    Parameters
+    ----------
+    q : (3, 4, 4) int64
+        Prescaled, quantized control points.
+    o, d : (3,) float
+        Ray origin (grid units, in the chip frame, *not yet moved*) and unit direction.
+    unit, pre : float
+        Grid units per world unit, and the frame-change error bound (grid units).
+    max_depth, guard, stage_length, stages : int
+    acc_grid : float
+        A hit box smaller than this (grid units) along every axis is a result.
+    nearest : bool
+        Nearest mode: prune boxes entered beyond the nearest result's box, near-first.
+    frame : (3, 3) float
+        Chip axes in world coordinates, to rotate normals back.
+    ws : tuple
+        :func:`workspace` of at least this depth.
+    res_i : (K, 3) int64, res_f : (K, 5) float
+        Output rows (iu, iv, depth) and (t_in, t_out, nx, ny, nz); t in world units from the
+        original origin.  K >= 1.
+
+    Returns
+    -------
+    n_results : int
+        Results found.  In all mode, K + 1 means the search stopped for lack of room.
+    nodes : int
+        Boxes tested (the root included).
+    subdivisions : int
+        Quadrant splits performed.
+    """
+    (stack_q, stack_m, stack_b, g, h, _q, _p, pad_hi, store, fs, kid_box, kid_t, kids_o,
+     _frame, rows) = ws
+    inv = fs[0]
+    om = fs[1]
+    nrm = fs[2]
+    root = fs[5:7]
+    kids_t = fs[7]
+    for c in range(3):
+        inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
+    u = 2.0 ** -53
+    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    pad_table(max_depth, guard, stage_length, stages, pre, pad_hi, store)
+    pad_lo = pre
+    cap = res_i.shape[0]
+    nodes = 1
+    subdivisions = 0
+    n_res = 0
+    best_in = np.inf
+    best_out = np.inf
+
+    # Root box and the ray's entry point on it
+    for c in range(3):
+        lo = q[c, 0, 0]
+        hi = lo
+        for i in range(4):
+            for j in range(4):
+                v = q[c, i, j]
+                lo = min(lo, v)
+                hi = max(hi, v)
+        root[0, c] = float(lo) - pad_lo
+        root[1, c] = float(hi) + pad_hi[0]
+    t_in, t_out = slab(root, o, d, inv, widen)
+    if t_in > t_out:
+        return 0, nodes, subdivisions
+    # Move the origin to the entry point; its rounding is padded into every box below
+    move_err = 0.0
+    for c in range(3):
+        om[c] = o[c] + t_in * d[c]
+        if d[c] != 0.0:
+            move_err = max(move_err, 2.0 * u * (abs(o[c]) + abs(t_in * d[c])))
+    t_entry = t_in
+    move_pad = np.ceil(move_err)
+    if move_pad > 0.0:
+        for c in range(3):
+            root[0, c] -= move_pad
+            root[1, c] += move_pad
+        pad_lo += move_pad
+        for dd in range(max_depth + 1):
+            pad_hi[dd] += move_pad
+
+    # Push the root
+    for c in range(3):
+        for i in range(4):
+            for j in range(4):
+                stack_q[0, c, i, j] = q[c, i, j]
+        stack_b[0, 0, c] = root[0, c]
+        stack_b[0, 1, c] = root[1, c]
+    stack_m[0, 0] = 0
+    stack_m[0, 1] = 0
+    stack_m[0, 2] = 0
+    stack_b[0, 2, 0] = 0.0
+    stack_b[0, 2, 1] = t_out - t_entry
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        depth = stack_m[sp, 0]
+        iu = stack_m[sp, 1]
+        iv = stack_m[sp, 2]
+        if nearest and stack_b[sp, 2, 0] > best_out:
+            continue
+        # Subdivide into quadrants
+        split_grid(stack_q[sp], g, h)
+        subdivisions += 1
+        cd = depth + 1
+        nk = 0
+        quadrant_boxes(g, pad_lo, pad_hi[cd], stack_b, sp, rows, kid_box)
+        for a in range(2):
+            for b in range(2):
+                nodes += 1
+                k = 2 * a + b
+                box = kid_box[k]
+                ti, to = slab(box, om, d, inv, widen)
+                if ti > to:
+                    continue
+                if nearest and ti > best_out:
+                    continue
+                # Termination: depth D reached, or the box is within the accuracy
+                small = True
+                for c in range(3):
+                    if box[1, c] - box[0, c] >= acc_grid:
+                        small = False
+                if cd >= max_depth or small:
+                    # World t, rounded outwards (the sum is the one rounding)
+                    sa = t_entry + ti
+                    sb = t_entry + to
+                    tin_w = (sa - abs(sa) * 2.0 * u) / unit
+                    tout_w = (sb + abs(sb) * 2.0 * u) / unit
+                    slot = n_res
+                    if nearest:
+                        if tin_w >= best_in:
+                            continue
+                        best_in = tin_w
+                        best_out = to
+                        slot = 0
+                        n_res = 1
+                    else:
+                        n_res += 1
+                        if slot >= cap:
+                            # Out of room: stop; the host retries with more room or less depth
+                            return n_res, nodes, subdivisions
+                    corner_normal(g, a, b, frame, nrm)
+                    res_i[slot, 0] = 2 * iu + a
+                    res_i[slot, 1] = 2 * iv + b
+                    res_i[slot, 2] = cd
+                    res_f[slot, 0] = tin_w
+                    res_f[slot, 1] = tout_w
+                    res_f[slot, 2] = nrm[0]
+                    res_f[slot, 3] = nrm[1]
+                    res_f[slot, 4] = nrm[2]
+                    continue
+                # Needs further testing: keep it for the stack
+                kids_o[nk] = k
+                kids_t[nk] = ti
+                kid_t[k, 0] = ti
+                kid_t[k, 1] = to
+                nk += 1
+        if nk == 0:
+            continue
+        # Nearest mode pushes far-first so the nearest child is popped first
+        if nearest:
+            for x in range(1, nk):
+                y = x
+                while y > 0 and kids_t[y - 1] < kids_t[y]:
+                    kids_t[y - 1], kids_t[y] = kids_t[y], kids_t[y - 1]
+                    kids_o[y - 1], kids_o[y] = kids_o[y], kids_o[y - 1]
+                    y -= 1
+        trunc = store[cd]
+        for x in range(nk):
+            k = kids_o[x]
+            a = k // 2
+            b = k % 2
+            i0 = 3 * a
+            j0 = 3 * b
+            for c in range(3):
+                for i in range(4):
+                    for j in range(4):
+                        v = g[c, i0 + i, j0 + j]
+                        if trunc:
+                            # A stage boundary: the chip stores these control points in L bits
+                            v = (v >> guard) << guard
+                        stack_q[sp, c, i, j] = v
+            stack_m[sp, 0] = cd
+            stack_m[sp, 1] = 2 * iu + a
+            stack_m[sp, 2] = 2 * iv + b
+            for c in range(3):
+                stack_b[sp, 0, c] = kid_box[k, 0, c]
+                stack_b[sp, 1, c] = kid_box[k, 1, c]
+            stack_b[sp, 2, 0] = kid_t[k, 0]
+            stack_b[sp, 2, 1] = kid_t[k, 1]
+            sp += 1
+    return n_res, nodes, subdivisions
+
+
+@njit(**JIT)
+def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, stage_length,
+                   stages, accuracy, nearest, ws, res_i, res_f):
+    """Host side of one ray/patch pair: choose the frame, prescale, run the search.
+
+    Parameters
+    ----------
+    cp : (4, 4, 3) float
+    origin, direction : (3,) float
+        World ray; ``direction`` is unit length.
+    world_frame : bool
+        Prescale in world axes (True) or in the ray's own frame (False).
+    accuracy : float
+        World-unit accuracy requirement, 0 for none.
+    ws : tuple
+        :func:`workspace`.
+
+    Returns
+    -------
+    n_results, nodes, subdivisions : int
+        As :func:`search`.
+    """
+    q = ws[5]
+    p = ws[6]
+    fs = ws[9]
+    frame = ws[13]
+    if world_frame:
+        for a in range(3):
+            for b in range(3):
+                frame[a, b] = 1.0 if a == b else 0.0
+    else:
+        ray_frame(direction, frame)
+    unit, pre = prescale(cp, origin, frame, bits, guard, q, p, fs[8], fs[9])
+    m = fs[8]
+    o = fs[10]
+    d = fs[11]
+    for c in range(3):
+        # The ray's origin in grid units: exact, a power-of-two multiple of -m
+        o[c] = -m[c] * unit
+        d[c] = frame[c, 0] * direction[0] + frame[c, 1] * direction[1] + frame[c, 2] * direction[2]
+    if not world_frame:
+        d[0] = 0.0
+        d[1] = 0.0
+        d[2] = 1.0
+    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
+    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
+    resolution = 2.0 * float(np.int64(1) << guard)
+    acc_grid = max(accuracy * unit, resolution)
+    return search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
+                  nearest, frame, ws, res_i, res_f)

@@ -1,0 +1,88 @@
+"""Configuration of the software chip: word length, depth, accuracy, mode, frame, stages."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+#: Width of the software datapath in bits: the L bits of a prescaled control point plus
+#: the guard bits kept below them (G = DATAPATH_BITS - L).  48 keeps every box corner an
+#: integer below 2**53 (exact in float64) and every sum in the subdivider below 2**51.
+DATAPATH_BITS = 48
+
+MODES = ("all", "nearest")
+FRAMES = ("ray", "world")
+
+
+@dataclass(frozen=True)
+class KernelConfig:
+    """Parameters of the ray/patch chip.
+
+    Parameters
+    ----------
+    bits : int
+        L, bits per prescaled control-point component (8 to 30).  24 is the paper's
+        Example II, 12 its Example I.
+    max_depth : int, optional
+        D, the maximum subdivision level (1 to 2 L).  Default ``bits - 3``: 21 for L = 24,
+        9 for L = 12, as in the paper's examples.
+    accuracy : float, optional
+        Accuracy requirement in world units: a hit subpatch whose padded box is smaller
+        than this along every axis is a result even above depth D.  Whatever it is, a
+        subpatch below one L-bit quantization step of its patch's box (padded box under
+        two steps) is a result: the chip cannot tell its parts apart.
+    mode : {"all", "nearest"}
+        Report every result subpatch, or only the nearest one.
+    frame : {"ray", "world"}
+        The frame the host prescales each patch into.  "world": axes of the world (the
+        chip's boxes are world-axis aligned).  "ray": an orthonormal frame whose third
+        axis is the ray; the box test then reduces to a 2D point-in-rectangle test and is
+        exact in floating point.
+    max_results : int
+        Most results kept for one ray/patch pair (1 to 2**20).  A ray along a curve of the
+        surface (lying in a planar face, through a sphere pole) meets about 2**D result
+        subpatches; past this many, the host searches the pair again 4 levels shallower,
+        which still finds every intersection, at coarser resolution, and counts it.
+    stages : int
+        N, the chip's subdivision stages.  With N > 1 the control points of subpatches at
+        depths ``k (Ds - 1)``, k = 1 .. N-1, are stored back to L bits (losing the guard
+        bits), where ``Ds = ceil((D - 1) / N) + 1``; this is the only way stages change
+        numbers.
+        1 (default): the stack keeps full-width control points.
+    """
+
+    bits: int = 24
+    max_depth: int | None = None
+    accuracy: float | None = None
+    mode: str = "all"
+    frame: str = "ray"
+    max_results: int = 4096
+    stages: int = 1
+    guard_bits: int = field(init=False)
+    stage_length: int = field(init=False)
+
+    def __post_init__(self):
+        if not isinstance(self.bits, (int,)) or isinstance(self.bits, bool) or not 8 <= self.bits <= 30:
+            raise ValueError(f"bits must be an integer from 8 to 30, got {self.bits!r}")
+        depth = self.bits - 3 if self.max_depth is None else self.max_depth
+        if not isinstance(depth, int) or isinstance(depth, bool) or not 1 <= depth <= 2 * self.bits:
+            raise ValueError(f"max_depth must be an integer from 1 to 2*bits={2 * self.bits}, got {depth!r}")
+        object.__setattr__(self, "max_depth", depth)
+        if self.accuracy is not None:
+            acc = float(self.accuracy)
+            if not (math.isfinite(acc) and acc > 0.0):
+                raise ValueError(f"accuracy must be a positive finite length, got {self.accuracy!r}")
+            object.__setattr__(self, "accuracy", acc)
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
+        if not isinstance(self.max_results, int) or isinstance(self.max_results, bool) or not 1 <= self.max_results <= 2 ** 20:
+            raise ValueError(f"max_results must be an integer from 1 to 2**20, got {self.max_results!r}")
+        if not isinstance(self.stages, int) or isinstance(self.stages, bool) or not 1 <= self.stages <= depth:
+            raise ValueError(f"stages must be an integer from 1 to max_depth={depth}, got {self.stages!r}")
+        object.__setattr__(self, "guard_bits", DATAPATH_BITS - self.bits)
+        object.__setattr__(self, "stage_length", -(-(depth - 1) // self.stages) + 1)
+
+    @property
+    def nearest(self) -> bool:
+        return self.mode == "nearest"

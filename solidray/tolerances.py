@@ -1,0 +1,178 @@
+"""Every numerical tolerance of solidray, in one place, each scaled by the model.
+
+solidray avoids bare epsilons.  Where a bound can be derived (the kernel's fixed-point
+rounding, floating-point slab tests) it is derived in the code that needs it, and the
+derivation is written next to it.  What is left is a *choice*, listed here with the
+reason for its value.  All lengths are relative: a quantity called ``*_rel`` is multiplied
+by the model's length scale (the diagonal of its bounding box) before use, so a part in
+micrometres and a part in kilometres behave the same.
+
+Numba freezes module globals at compile time, so compiled kernels never read this module:
+the host code reads it and passes the numbers in as arguments.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: Unit round-off of float64 (2**-53).
+UNIT_ROUNDOFF = float(np.finfo(np.float64).eps) / 2.0
+
+
+def gamma(n: int) -> float:
+    """Higham's gamma_n = n u / (1 - n u): bound on the relative error of n float64 operations."""
+    return n * UNIT_ROUNDOFF / (1.0 - n * UNIT_ROUNDOFF)
+
+
+def length_scale(points) -> float:
+    """Diagonal of the axis-aligned bounding box of ``points`` ((..., 3) float).
+
+    This is the length every relative tolerance of a model is multiplied by.  A model that
+    is a single point gets its largest absolute coordinate (or 1 when that is 0) so that the
+    scaled tolerances never vanish.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if p.size == 0:
+        return 1.0
+    diag = float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
+    if diag > 0.0:
+        return diag
+    big = float(np.abs(p).max())
+    return big if big > 0.0 else 1.0
+
+
+#: Relative fit tolerance for turning CAD surfaces into bicubic Bezier patches when the
+#: caller does not give one: 1e-7 of the model's diagonal.  A surface error delta changes a
+#: volume by about area * delta, i.e. relatively by ~3 delta / size for compact parts, so
+#: 1e-7 keeps the fit below the default 1e-6 mass-property tolerance with margin.
+FIT_TOLERANCE_REL = 1e-7
+
+
+# --- CAD import (solidray.cad_import) ----------------------------------------------------
+# The fit tolerance above is absolute once multiplied by the length scale; the constants
+# below are fractions of that absolute fit tolerance (or of a parameter range), so they
+# scale with the model too.
+
+#: The bicubic fit of a non-exact face is refined until the error measured on its own
+#: samples (a 5 x 5 grid per patch) is at most this fraction of the fit tolerance.  The
+#: margin covers maxima between the samples: for a smooth surface the Hermite error is
+#: ~ s^2 (1-s)^2 t^2 (1-t)^2-shaped per patch and the 1/2 sample sits on its peak, so the
+#: denser re-measurement (tests) stays below the tolerance itself.
+FIT_TARGET_FRACTION = 0.5
+
+#: Trim loops are polylines in (u, v).  Each pcurve is bisected until the surface point of
+#: every chord's midpoint and quarter points lies within this fraction of the fit tolerance
+#: of the surface point of the true curve: the chord error is measured in 3D, not guessed.
+TRIM_CHORD_FRACTION = 0.5
+
+#: A hit whose (u, v) lies within this many fit tolerances (measured in 3D through the
+#: face's largest |dS/du|, |dS/dv|) of a trim loop counts as on the boundary, i.e. inside:
+#: both faces sharing the edge keep it and grouping merges the pair.  One tolerance is the
+#: size of the fit error that already makes the exact edge position uncertain.
+TRIM_BAND_FACTOR = 1.0
+
+#: Patch-grid edges that coincide within this fraction of the fit tolerance (the two sides
+#: of a seam, all points of a degenerate edge such as a sphere pole or cone apex) are made
+#: bitwise identical, so no crack is left for a ray to leak through.  Roundoff in OCCT's
+#: evaluation at those edges is ~1e-16 of the coordinates; the snap moves points by at most
+#: this much, which the measured fit error then includes.
+SEAM_SNAP_FRACTION = 1e-3
+
+#: Rational B-spline/Bezier weights that agree to this relative spread are treated as a
+#: polynomial surface (exact path): STEP writers store weights with 13-17 digits, so a
+#: "rational" surface with all weights 1.0 is common.  A spread of 1e-12 changes points by
+#: ~1e-12 relative, far below any fit tolerance.
+WEIGHT_EQUAL_REL = 1e-12
+
+#: Knots/breakpoints closer than this fraction of the face's parameter range are merged
+#: (as is the parametric tolerance passed to OCCT's Bezier extraction): closer ones only
+#: produce sliver patches.
+KNOT_MERGE_REL = 1e-9
+
+#: Central-difference step (fraction of the face's v-range) for the twist S_uv where OCCT
+#: gives no second derivatives: the truncation error ~h^2 and the rounding error ~eps/h
+#: balance near eps^(1/3) ~ 6e-6; the resulting fit error is measured, not assumed.
+TWIST_FD_STEP_REL = 1e-5
+
+# --- grouping (solidray.grouping) ----------------------------------------------------
+
+#: A result whose exact outward normal n and unit direction d have |n . d| at most this is
+#: *grazing*: it does not tell which side of the surface the ray is on.  At 1e-9 the sign of
+#: n . d, computed in float64 from exact patch derivatives (relative error ~1e-15), is
+#: still certain, while a ray lying in a face (n . d = 0 up to rounding) is recognised.
+GRAZING_COS = 1e-9
+
+#: |Su x Sv| below this fraction of |Su| |Sv| is a degenerate point (a sphere pole, a cone
+#: apex, a collapsed edge): the normal there comes from the chip's corner control points.
+DEGENERATE_NORMAL_REL = 1e-12
+
+#: Newton steps polishing each intersection from the chip's averages (quadratic
+#: convergence from ~2**-21 reaches float64 round-off in 2-3 steps; 6 leave margin).
+NEWTON_STEPS = 6
+
+#: A polished root is accepted when |S(u, v) - o - t d| is below this fraction of its
+#: patch's size (float64 evaluation of a cubic reaches ~1e-15; 1e-10 rejects the
+#: non-converged, e.g. at tangencies where the chip's average is kept instead).
+NEWTON_RESIDUAL_REL = 1e-10
+
+#: An inconsistent ray is re-cast at most this many times, each time from an origin moved
+#: across the ray by NUDGE_REL * k of the model's length scale (k = 1, 2, ...).
+REPAIR_ATTEMPTS = 2
+
+#: 1e-7 of the model: far above the chip's resolution (2**-24 of a patch, so the nudged
+#: ray really is another ray) and small enough that a quadrature point moved by it
+#: changes a smooth integrand by a relative ~1e-7.
+NUDGE_REL = 1e-7
+
+#: Neighbouring patches of a patch set meet to within round-off: a polished root up to
+#: this fraction of the length scale beyond a patch's edge still counts as on the patch
+#: (1e-12: far above float64 evaluation error ~1e-15, far below any real crack).  A model
+#: imported from CAD uses its fit tolerance instead, since its faces are fitted apart.
+EDGE_BAND_REL = 1e-12
+
+
+# --- mass properties (solidray.massprops) ---------------------------------------------
+
+#: Share of the requested mass-property tolerance given to the quadrature over the ray
+#: grid.  The other budget terms (Newton residuals, fit, inconsistent rays) are measured,
+#: not allotted; half leaves them room without making the quadrature much dearer (its
+#: cost grows like tolerance**-(2/3) at silhouettes).
+MASSPROPS_QUADRATURE_SHARE = 0.5
+
+#: The projection rectangle is the control points' projection widened by this fraction of
+#: the diagonal, so that no ray runs exactly along the box's edge.
+MASSPROPS_PLANE_PAD_REL = 1e-9
+
+#: Rays start this fraction of the diagonal before the solid's control-point box along the
+#: direction, so every origin is outside the solid (and its box) by a clear margin.
+MASSPROPS_START_REL = 1e-2
+
+#: Chip depth when Newton polishes every crossing (refine=True): the chip only has to
+#: separate crossings and certify brackets for Newton.  Chosen by measurement
+#: (bench/massprops.py --depths): shallower depths leave more inconsistent rays.
+MASSPROPS_REFINED_DEPTH = 21
+
+#: |n . d| below this counts as this in the per-crossing t error bounds (error/|n . d|);
+#: the bound is capped by the crossing's certified bracket anyway.
+MASSPROPS_COS_FLOOR = 1e-12
+
+#: Base quadtree cells (about square) over the projection plane; each casts
+#: GAUSS_POINTS**2 rays, and the first round tests them all with their children.  64
+#: cells with 3 x 3 rays and 4 children each put ~2900 rays on the plane, a spacing of
+#: ~1/50 of the part.
+MASSPROPS_BASE_CELLS = 64
+
+#: Deepest quadtree level: cells 2**-18 of the plane (far below any tolerance we reach).
+MASSPROPS_MAX_LEVEL = 18
+
+#: Cells whose rays do not all cross the same faces the same way are split regardless of
+#: their error estimate down to 2**-STRUCTURE_LEVELS of the plane's side (a coarse cell
+#: can agree with its children by luck; at 1/64 of the part the quadtree's own estimate
+#: is trusted).
+MASSPROPS_STRUCTURE_LEVELS = 6
+
+#: Ray budget per solid; past it refinement stops and the result says it did not converge.
+MASSPROPS_MAX_RAYS = 4_000_000
+
+#: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
+#: miss entirely must not get a zero scale).
+MASSPROPS_MIN_VOLUME_REL = 1e-12

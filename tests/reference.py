@@ -1,0 +1,169 @@
+"""Independent references for the tests: nothing here imports solidray.
+
+Bicubic Bezier evaluation in the Bernstein basis, exact ray/patch intersections by dense
+seeding plus Newton (refined in mpmath at 50 digits), and test patches and solids.
+"""
+from __future__ import annotations
+
+import mpmath
+import numpy as np
+
+_BINOM = np.array([1.0, 3.0, 3.0, 1.0])
+
+
+def bernstein(t):
+    """(..., 4) cubic Bernstein values, and their derivatives, at t (...) float."""
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    k = np.arange(4)
+    b = _BINOM * t ** k * (1 - t) ** (3 - k)
+    # d/dt of B_k = 3 (B_{k-1}^2 - B_k^2) in degree 2
+    t2 = t[..., 0]
+    b2 = np.stack([(1 - t2) ** 2, 2 * t2 * (1 - t2), t2 ** 2], axis=-1)
+    db = np.zeros(b.shape)
+    db[..., 0] = -3 * b2[..., 0]
+    db[..., 1] = 3 * (b2[..., 0] - b2[..., 1])
+    db[..., 2] = 3 * (b2[..., 1] - b2[..., 2])
+    db[..., 3] = 3 * b2[..., 2]
+    return b, db
+
+
+def evaluate(P, u, v):
+    """Point, dS/du, dS/dv of patch P (4, 4, 3) at u, v (n,) -> three (n, 3) arrays."""
+    bu, dbu = bernstein(u)
+    bv, dbv = bernstein(v)
+    S = np.einsum("ni,nj,ijc->nc", bu, bv, P)
+    Su = np.einsum("ni,nj,ijc->nc", dbu, bv, P)
+    Sv = np.einsum("ni,nj,ijc->nc", bu, dbv, P)
+    return S, Su, Sv
+
+
+def _mp_eval(P, u, v):
+    def b(t):
+        return [mpmath.binomial(3, k) * t ** k * (1 - t) ** (3 - k) for k in range(4)]
+
+    def db(t):
+        b2 = [(1 - t) ** 2, 2 * t * (1 - t), t ** 2]
+        return [-3 * b2[0], 3 * (b2[0] - b2[1]), 3 * (b2[1] - b2[2]), 3 * b2[2]]
+
+    bu, bv, dbu, dbv = b(u), b(v), db(u), db(v)
+    S = [mpmath.mpf(0)] * 3
+    Su = [mpmath.mpf(0)] * 3
+    Sv = [mpmath.mpf(0)] * 3
+    for i in range(4):
+        for j in range(4):
+            for c in range(3):
+                p = mpmath.mpf(float(P[i, j, c]))
+                S[c] += bu[i] * bv[j] * p
+                Su[c] += dbu[i] * bv[j] * p
+                Sv[c] += bu[i] * dbv[j] * p
+    return S, Su, Sv
+
+
+def ray_patch_roots(P, o, d, seeds=24, slack=1e-9):
+    """All intersections of the ray o + t d (t >= 0; d need not be unit) with patch P.
+
+    Dense seeding on a ``seeds x seeds`` grid in (u, v), Newton in float64 on
+    F(u, v, t) = S(u, v) - o - t d, then 30 Newton steps in mpmath at 50 digits for the
+    converged ones; roots with (u, v) in [0, 1]^2 (within ``slack``) and t >= 0 are kept,
+    duplicates merged.  Tangential roots (singular Jacobian) are kept when the residual
+    vanishes even if Newton converges slowly.
+
+    Returns
+    -------
+    (k, 3) float : rows (u, v, t), t along the *unit* direction.
+    """
+    o = np.asarray(o, float)
+    d = np.asarray(d, float)
+    dn = d / np.linalg.norm(d)
+    g = (np.arange(seeds) + 0.5) / seeds
+    uu, vv = np.meshgrid(g, g, indexing="ij")
+    u = uu.ravel().copy()
+    v = vv.ravel().copy()
+    S, _, _ = evaluate(P, u, v)
+    t = (S - o) @ dn
+    for _ in range(60):
+        S, Su, Sv = evaluate(P, u, v)
+        F = S - o - t[:, None] * dn
+        J = np.stack([Su, Sv, -np.broadcast_to(dn, Su.shape)], axis=-1)
+        with np.errstate(all="ignore"):
+            det = np.linalg.det(J)
+            ok = np.abs(det) > 1e-300
+            delta = np.zeros((u.size, 3))
+            delta[ok] = np.linalg.solve(J[ok], F[ok][..., None])[..., 0]
+        u = np.clip(u - delta[:, 0], -0.5, 1.5)
+        v = np.clip(v - delta[:, 1], -0.5, 1.5)
+        t = t - delta[:, 2]
+    S, Su, Sv = evaluate(P, u, v)
+    scale = max(np.abs(P).max(), np.abs(o).max(), 1.0)
+    res = np.linalg.norm(S - o - t[:, None] * dn, axis=1)
+    keep = (res < 1e-9 * scale) & (u > -slack) & (u < 1 + slack) & (v > -slack) & (v < 1 + slack) & (t >= -1e-12 * scale)
+    roots = []
+    for ui, vi, ti in zip(u[keep], v[keep], t[keep]):
+        if any(abs(ui - r[0]) < 1e-7 and abs(vi - r[1]) < 1e-7 for r in roots):
+            continue
+        roots.append(_refine(P, o, dn, ui, vi, ti))
+    out = np.array(roots, float).reshape(-1, 3)
+    if out.size:
+        out[:, :2] = np.clip(out[:, :2], 0.0, 1.0)
+    return out
+
+
+def _refine(P, o, dn, u, v, t):
+    with mpmath.workdps(50):
+        x = [mpmath.mpf(float(u)), mpmath.mpf(float(v)), mpmath.mpf(float(t))]
+        om = [mpmath.mpf(float(c)) for c in o]
+        dm = [mpmath.mpf(float(c)) for c in dn]
+        for _ in range(30):
+            S, Su, Sv = _mp_eval(P, x[0], x[1])
+            F = mpmath.matrix([S[c] - om[c] - x[2] * dm[c] for c in range(3)])
+            J = mpmath.matrix([[Su[c], Sv[c], -dm[c]] for c in range(3)])
+            try:
+                dx = mpmath.lu_solve(J, F)
+            except ZeroDivisionError:
+                break
+            x = [x[k] - dx[k] for k in range(3)]
+            if max(abs(dx[k]) for k in range(3)) < mpmath.mpf(10) ** -40:
+                break
+        return [float(x[0]), float(x[1]), float(x[2])]
+
+
+def subpatch(P, u0, u1, v0, v1):
+    """Control points of the subpatch [u0, u1] x [v0, v1] of P, by blossoming in float64."""
+    def curve_sub(c, a, b):
+        # c: (4, ...) Bezier control points; returns control points on [a, b]
+        def blossom(t1, t2, t3):
+            pts = list(c)
+            for tt in (t1, t2, t3):
+                pts = [(1 - tt) * pts[k] + tt * pts[k + 1] for k in range(len(pts) - 1)]
+            return pts[0]
+        return np.array([blossom(a, a, a), blossom(a, a, b), blossom(a, b, b), blossom(b, b, b)])
+    Q = curve_sub(P, u0, u1)
+    Q = np.swapaxes(curve_sub(np.swapaxes(Q, 0, 1), v0, v1), 0, 1)
+    return Q
+
+
+def bulged_patch(rng=None, bulge=0.3, size=1.0):
+    """A moderately curved patch over [0, size]^2 with a bump, optionally randomized."""
+    g = np.linspace(0, size, 4)
+    P = np.zeros((4, 4, 3))
+    for i in range(4):
+        for j in range(4):
+            P[i, j] = [g[i], g[j], bulge * size * (1.0 if 0 < i < 3 and 0 < j < 3 else 0.0)]
+    if rng is not None:
+        P += rng.normal(scale=0.08 * size, size=P.shape)
+    return P
+
+
+def flat_patch(corner, du, dv):
+    """A planar bilinear patch as a bicubic: corner + s du + t dv."""
+    s = np.linspace(0, 1, 4)
+    return (np.asarray(corner, float)[None, None, :] + s[:, None, None] * np.asarray(du, float)
+            + s[None, :, None] * np.asarray(dv, float))
+
+
+def random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q

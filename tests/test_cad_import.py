@@ -1,0 +1,515 @@
+"""Tests of solidray.cad_import: units, names, exact and fitted patches, trims, orientation,
+bad input, and the real STEP files in ../shared/step (skipped where that folder is absent).
+
+The checks are independent of the code under test where it matters: patches are evaluated
+here with a plain Bernstein sum, on a denser sample grid than the fit measured itself;
+OCCT (evaluation, solid classifier, ray/shape intersector) is the reference.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solidray import tolerances
+from solidray.cad_import import CadImportError, Face, load_step, trim_arrays, \
+    contains_kernel
+
+from OCP.BRepAdaptor import BRepAdaptor_Surface
+from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+from OCP.GeomAbs import GeomAbs_BSplineSurface
+from OCP.IntCurvesFace import IntCurvesFace_ShapeIntersector
+from OCP.TopAbs import TopAbs_IN, TopAbs_OUT
+from OCP.gp import gp_Dir, gp_Lin, gp_Pnt
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "models"
+SHARED = ROOT.parent / "shared" / "step"
+REF = json.loads((MODELS / "reference.json").read_text())
+NAMES = sorted(REF["models"])
+UNIT_WORDS = {"MM": "millimetre", "INCH": "inch", "M": "metre"}
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {n: load_step(MODELS / REF["models"][n]["file"]) for n in NAMES}
+
+
+# --- independent patch evaluation -----------------------------------------------------
+
+def bernstein(x):
+    x = np.asarray(x, float)
+    return np.stack([(1 - x) ** 3, 3 * x * (1 - x) ** 2, 3 * x ** 2 * (1 - x), x ** 3], -1)
+
+
+def patch_points(cp, s, t):
+    """cp (P,4,4,3), s (a,), t (b,) -> (P,a,b,3) by the Bernstein sum, term by term."""
+    bs, bt = bernstein(s), bernstein(t)
+    out = np.zeros((cp.shape[0], len(s), len(t), 3))
+    for i in range(4):
+        for j in range(4):
+            out += bs[None, :, i, None, None] * bt[None, None, :, j, None] * cp[:, None, None, i, j]
+    return out
+
+
+def patch_derivs(cp, s, t):
+    """dS/ds, dS/dt at paired (s, t) of single patches: cp (n,4,4,3), s,t (n,)."""
+    s, t = np.asarray(s, float), np.asarray(t, float)
+    bs, bt = bernstein(s), bernstein(t)
+    ds = np.stack([-3 * (1 - s) ** 2, 3 * (1 - s) ** 2 - 6 * s * (1 - s),
+                   6 * s * (1 - s) - 3 * s ** 2, 3 * s ** 2], -1)
+    dt = np.stack([-3 * (1 - t) ** 2, 3 * (1 - t) ** 2 - 6 * t * (1 - t),
+                   6 * t * (1 - t) - 3 * t ** 2, 3 * t ** 2], -1)
+    p = np.einsum("ni,nj,nijk->nk", bs, bt, cp)
+    return p, np.einsum("ni,nj,nijk->nk", ds, bt, cp), np.einsum("ni,nj,nijk->nk", bs, dt, cp)
+
+
+DENSE = (np.arange(9) + 0.5) / 9  # 9 x 9 per patch, none on the fit's own 1/4 grid but 1/2
+
+
+def dense_face_error(model, face):
+    sl = face.patch_slice
+    cp = model.patches.control_points[sl]
+    pm = model.patches.param_map[sl]
+    got = patch_points(cp, DENSE, DENSE)                                   # (P,9,9,3)
+    u = pm[:, 0, None] + DENSE[None] * (pm[:, 1] - pm[:, 0])[:, None]      # (P,9)
+    v = pm[:, 2, None] + DENSE[None] * (pm[:, 3] - pm[:, 2])[:, None]
+    uu = np.broadcast_to(u[:, :, None], got.shape[:3]).reshape(-1)
+    vv = np.broadcast_to(v[:, None, :], got.shape[:3]).reshape(-1)
+    ref = model.surface_points(face.index, uu, vv).reshape(got.shape)
+    return float(np.linalg.norm(got - ref, axis=-1).max())
+
+
+# --- every model -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", NAMES)
+def test_model_loads_with_units_solids_and_all_faces(models, name):
+    m, ref = models[name], REF["models"][name]
+    assert m.unit == "mm"
+    assert m.file_unit == UNIT_WORDS[ref["file_unit"]]
+    assert len(m.solids) == ref["n_solids"]
+    assert m.warnings == []
+    assert m.tolerance == pytest.approx(tolerances.FIT_TOLERANCE_REL * m.length_scale)
+    assert "mm" in m.describe() and m.file_unit in m.describe()
+    nface = 0
+    for s in m.solids:
+        for fi in s.face_indices:
+            f = m.faces[fi]
+            assert f.solid == s.index and f.patch_slice.stop > f.patch_slice.start
+            assert np.all(m.patches.face[f.patch_slice] == f.index)
+            assert np.all(m.patches.solid[f.patch_slice] == s.index)
+            assert 0.0 <= f.fit_error <= m.tolerance
+            for lp in f.loops:
+                assert np.array_equal(lp[0], lp[-1])
+            nface += 1
+    assert nface == len(m.faces)
+    # the patches cover the part: their hull's box matches the reference volume's scale
+    lo = m.patches.control_points.reshape(-1, 3).min(0)
+    hi = m.patches.control_points.reshape(-1, 3).max(0)
+    assert np.prod(hi - lo) >= ref["total"]["occt"]["volume"] * (1 - 1e-9)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_fit_error_bound_holds_on_denser_samples(models, name):
+    m = models[name]
+    for f in m.faces:
+        err = dense_face_error(m, f)
+        assert err <= m.tolerance, (f.index, f.surface_type, err, m.tolerance)
+        # the stored error is honest: the denser grid finds at most a little more (plus
+        # float64 rounding of coordinates as large as the part's distance from the origin)
+        rounding = 1e-12 * m.length_scale + 4e-15 * np.abs(m.patches.control_points).max()
+        assert err <= 1.5 * f.fit_error + rounding, (f.index, err, f.fit_error)
+
+
+def _bspline_degrees(m, f):
+    ad = BRepAdaptor_Surface(m.occt_face(f.index))
+    if ad.GetType() != GeomAbs_BSplineSurface:
+        return None
+    b = ad.BSpline()
+    return b.UDegree(), b.VDegree(), b.IsURational() or b.IsVRational()
+
+
+def test_exact_surfaces_stay_exact(models):
+    seen = set()
+    for name in ("box_with_holes", "bspline_block", "loft"):
+        m = models[name]
+        for f in m.faces:
+            deg = _bspline_degrees(m, f)
+            if f.surface_type == "plane":
+                kind = "plane"
+            elif deg is not None and not deg[2] and max(deg[:2]) <= 3:
+                kind = f"bspline{max(deg[:2])}"
+            else:
+                continue
+            assert f.exact, (name, f.index, kind)
+            err = dense_face_error(m, f)
+            assert err <= 1e-12 * m.length_scale, (name, f.index, kind, err)
+            seen.add(kind)
+    assert {"plane", "bspline2", "bspline3"} <= seen, seen
+
+
+def test_non_exact_surfaces_are_fitted(models):
+    types = {f.surface_type for m in models.values() for f in m.faces if not f.exact}
+    assert {"cylinder", "cone", "sphere", "torus", "revolution", "bspline"} <= types
+    # the rational NURBS sphere goes through the fit, not the exact path
+    assert not models["nurbs_sphere"].faces[0].exact
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_patch_grid_is_watertight(models, name):
+    """Neighbouring patches share edges bit for bit; closed seams and poles close exactly."""
+    m = models[name]
+    for f in m.faces:
+        nu, nv = f.grid
+        cp = m.patches.control_points[f.patch_slice].reshape(nu, nv, 4, 4, 3)
+        assert np.array_equal(cp[1:, :, 0], cp[:-1, :, 3])
+        assert np.array_equal(cp[:, 1:, :, 0], cp[:, :-1, :, 3])
+        gap = 1e-9 * m.length_scale
+        if np.abs(cp[0, :, 0] - cp[-1, :, 3]).max() < gap:
+            assert np.array_equal(cp[0, :, 0], cp[-1, :, 3])
+        if np.abs(cp[:, 0, :, 0] - cp[:, -1, :, 3]).max() < gap:
+            assert np.array_equal(cp[:, 0, :, 0], cp[:, -1, :, 3])
+        for edge in (cp[:, 0, :, 0], cp[:, -1, :, 3], cp[0, :, 0], cp[-1, :, 3]):
+            pts = edge.reshape(-1, 3)
+            if np.abs(pts - pts[0]).max() < gap:
+                assert np.all(pts == pts[0])
+
+
+def test_poles_and_apex_are_collapsed(models):
+    for name in ("sphere", "nurbs_sphere", "huge_sphere", "cone"):
+        m = models[name]
+        f = max(m.faces, key=lambda f: f.patch_slice.stop - f.patch_slice.start)
+        nu, nv = f.grid
+        cp = m.patches.control_points[f.patch_slice].reshape(nu, nv, 4, 4, 3)
+        ends = [cp[:, 0, :, 0], cp[:, -1, :, 3], cp[0, :, 0], cp[-1, :, 3]]
+        collapsed = [e for e in ends if np.all(e.reshape(-1, 3) == e.reshape(-1, 3)[0])]
+        assert len(collapsed) == (1 if name == "cone" else 2), name
+
+
+# --- orientation ---------------------------------------------------------------------
+
+def _inside_points(m, f, k=5):
+    """Patch points (of up to 6 patches) that lie on the trimmed face."""
+    sl = np.arange(f.patch_slice.start, f.patch_slice.stop)
+    pick = sl[np.linspace(0, len(sl) - 1, min(len(sl), 6)).astype(int)]
+    k = k if len(sl) > 1 else 41  # one patch over a whole (maybe thin, holed) plane face
+    g = (np.arange(k) + 0.5) / k
+    pid = np.repeat(pick, k * k)
+    s = np.tile(np.repeat(g, k), len(pick))
+    t = np.tile(np.tile(g, k), len(pick))
+    u, v = m.patch_uv(pid, s, t)
+    ok = np.nonzero(m.face_contains(np.full(len(pid), f.index), u, v, band=0.0))[0]
+    ok = ok[np.linspace(0, len(ok) - 1, min(len(ok), 10)).astype(int)] if len(ok) else ok
+    return pid[ok], s[ok], t[ok]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_outward_normal_on_every_face(models, name):
+    m = models[name]
+    states = {}
+    for f in m.faces:
+        pid, s, t = _inside_points(m, f)
+        assert len(pid) > 0, (f.index, f.surface_type)
+        p, ds, dt = patch_derivs(m.patches.control_points[pid], s, t)
+        n = m.patches.sign[pid, None] * np.cross(ds, dt)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        step = 1e-4 * m.length_scale
+        cls = BRepClass3d_SolidClassifier(m.occt_solid(f.solid))
+        votes = []
+        for q, nn in zip(p, n):
+            cls.Perform(gp_Pnt(*(q + step * nn)), m.tolerance)
+            out_state = cls.State()
+            cls.Perform(gp_Pnt(*(q - step * nn)), m.tolerance)
+            votes.append(out_state == TopAbs_OUT and cls.State() == TopAbs_IN)
+        assert np.mean(votes) >= 0.8 and sum(votes) >= 1, (f.index, f.surface_type, votes)
+        states[f.reversed] = True
+    if name in ("box_with_holes", "shelled_box", "plate_many_holes"):
+        assert set(states) == {True, False}  # mixed FORWARD / REVERSED faces
+
+
+# --- trimming ------------------------------------------------------------------------
+
+def _square_face(loops):
+    return Face(0, 0, "plane", False, np.array([0, 10, 0, 10.0]), loops, 0.0, True,
+                slice(0, 1), (1, 1), np.array([1.0, 1.0]))
+
+
+def test_face_contains_kernel_on_a_plate_with_holes():
+    outer = np.array([[0, 0], [10, 0], [10, 10], [0, 10], [0, 0]], float)
+    a = np.linspace(0, 2 * np.pi, 400)
+    hole1 = np.c_[3 + np.cos(a), 3 + np.sin(a)]
+    hole2 = np.c_[7 + 1.5 * np.cos(a[::-1]), 6 + 1.5 * np.sin(a[::-1])]
+    arrs = trim_arrays([_square_face([outer, hole1, hole2])])
+    u = np.array([5.0, 3.0, 7.0, 3.0, 11.0, -0.0005, 10.0, 3.0 + 0.9995, 0.5])
+    v = np.array([5.0, 3.0, 6.0, 4.5, 5.0, 5.0, 10.0, 3.0, 9.5])
+    want_no_band = [True, False, False, True, False, False, None, False, True]
+    want_band = [True, False, False, True, False, True, True, True, True]
+    for band, want in ((0.0, want_no_band), (0.001, want_band)):
+        out = np.empty(len(u), bool)
+        contains_kernel(np.zeros(len(u), np.int64), u, v, *arrs[:5],
+                        np.full((1, 2), band), out)
+        for got, w in zip(out, want):
+            assert w is None or got == w, (band, out, want)
+    out = np.empty(2, bool)
+    contains_kernel(np.array([-1, 5]), np.zeros(2), np.zeros(2), *arrs[:5],
+                    np.zeros((1, 2)), out)
+    assert out.tolist() == [True, False]  # untrimmed patch; unknown face
+
+
+def _ray_patch_hits(cp, o, d):
+    """All (patch, s, t, ray parameter) where the ray o + l d meets the patches: Newton
+    from a 4 x 4 start grid on every patch whose box the ray touches."""
+    lo, hi = cp.reshape(len(cp), -1, 3).min(1), cp.reshape(len(cp), -1, 3).max(1)
+    pad = 1e-9 * np.abs(cp).max() + 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo - pad - o) / d
+        t2 = (hi + pad - o) / d
+    tmin = np.nanmax(np.where(np.isfinite(t1), np.minimum(t1, t2), -np.inf), axis=1)
+    tmax = np.nanmin(np.where(np.isfinite(t1), np.maximum(t1, t2), np.inf), axis=1)
+    par = (d == 0)
+    inside_par = np.all(~par | ((o >= lo - pad) & (o <= hi + pad)), axis=1)
+    cand = np.nonzero((tmin <= tmax) & inside_par)[0]
+    g = (np.arange(4) + 0.5) / 4
+    hits = []
+    for p in cand:
+        s = np.repeat(g, 4)
+        t = np.tile(g, 4)
+        lam = np.zeros(16)
+        c = np.repeat(cp[p][None], 16, axis=0)
+        for _ in range(30):
+            pt, ds, dt = patch_derivs(c, s, t)
+            r = pt - (o + lam[:, None] * d)
+            jac = np.stack([ds, dt, -np.broadcast_to(d, ds.shape)], axis=-1)
+            ok = np.abs(np.linalg.det(jac)) > 1e-300
+            step = np.zeros((16, 3))
+            step[ok] = np.linalg.solve(jac[ok], r[ok][..., None])[..., 0]
+            s, t, lam = np.clip(s - step[:, 0], -0.5, 1.5), np.clip(t - step[:, 1], -0.5, 1.5), \
+                lam - step[:, 2]
+        pt, _, _ = patch_derivs(c, s, t)
+        res = np.linalg.norm(pt - (o + lam[:, None] * d), axis=1)
+        good = (res < 1e-9 * (1 + np.abs(cp).max())) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+        for k in np.nonzero(good)[0]:
+            hits.append((p, s[k], t[k], lam[k]))
+    return hits
+
+
+def _valid_hits(m, o, d):
+    """Distinct ray parameters of hits that the trims keep."""
+    hits = _ray_patch_hits(m.patches.control_points, o, d)
+    if not hits:
+        return []
+    pid = np.array([h[0] for h in hits])
+    u, v = m.patch_uv(pid, [h[1] for h in hits], [h[2] for h in hits])
+    keep = m.face_contains(m.patches.face[pid], u, v)
+    lams = sorted(h[3] for h, k in zip(hits, keep) if k)
+    out = []
+    for x in lams:  # merge the same crossing found on neighbouring patches / faces
+        if not out or x - out[-1] > 1e-7 * m.length_scale:
+            out.append(x)
+    return out
+
+
+def _occt_hits(m, o, d):
+    inter = IntCurvesFace_ShapeIntersector()
+    inter.Load(m.occt_solid(0), m.tolerance)
+    inter.Perform(gp_Lin(gp_Pnt(*o), gp_Dir(*d)), -1e30, 1e30)
+    w = sorted(inter.WParameter(i) for i in range(1, inter.NbPnt() + 1))
+    out = []
+    for x in w:
+        if not out or x - out[-1] > 1e-7 * m.length_scale:
+            out.append(x)
+    return out
+
+
+def test_ray_through_a_hole_misses_the_plate(models):
+    m = models["box_with_holes"]
+    down = np.array([0.0, 0.0, -1.0])
+    # through hole centres (x, y) = (-18, 0), (0, 8), (20, -6): nothing is hit
+    for x, y in ((-18.0, 0.0), (0.0, 8.0), (20.0, -6.0), (-18.0 + 3.9, 0.0)):
+        assert _valid_hits(m, np.array([x, y, 50.0]), down) == [], (x, y)
+    # through material: top and bottom plate
+    for x, y in ((-25.0, 10.0), (10.0, 0.0), (-18.0 + 4.1, 0.0)):
+        hits = _valid_hits(m, np.array([x, y, 50.0]), down)
+        assert np.allclose(hits, [40.0, 60.0], atol=1e-6), (x, y, hits)
+
+
+@pytest.mark.parametrize("name", ["box_with_holes", "plate_many_holes", "bspline_block",
+                                  "filleted_bracket", "vase", "torus"])
+def test_trimmed_hits_match_occt_on_generic_rays(models, name):
+    m = models[name]
+    rng = np.random.default_rng(7)
+    lo = m.patches.control_points.reshape(-1, 3).min(0)
+    hi = m.patches.control_points.reshape(-1, 3).max(0)
+    centre, size = (lo + hi) / 2, (hi - lo)
+    checked = 0
+    for _ in range(12):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        target = centre + (rng.random(3) - 0.5) * size * 0.8
+        o = target - d * 2 * np.linalg.norm(size)
+        want = _occt_hits(m, o, d)
+        got = _valid_hits(m, o, d)
+        assert len(got) == len(want), (name, o, d, got, want)
+        assert np.allclose(got, want, atol=1e-5 * m.length_scale)
+        checked += len(want)
+    assert checked > 0
+
+
+# --- bad input -----------------------------------------------------------------------
+
+def _digest(p):
+    return hashlib.sha256(Path(p).read_bytes()).hexdigest(), os.stat(p).st_mtime_ns
+
+
+@pytest.mark.parametrize("fname, words", [
+    ("not_step.step", "not a STEP file"),
+    ("truncated.step", "truncated"),
+    ("surfaces_only.step", "no closed solid"),
+    ("open_shell.step", "open shell"),
+])
+def test_bad_inputs_raise_one_line_errors(fname, words):
+    path = MODELS / "bad" / fname
+    before = _digest(path)
+    with pytest.raises(CadImportError) as exc:
+        load_step(path)
+    msg = str(exc.value)
+    assert str(path) in msg and words in msg and "\n" not in msg
+    assert isinstance(exc.value, ValueError)
+    assert _digest(path) == before  # the user's file is never modified
+
+
+def test_missing_file_and_directory(tmp_path):
+    with pytest.raises(CadImportError, match="file not found"):
+        load_step(tmp_path / "nope.step")
+    with pytest.raises(CadImportError, match="directory"):
+        load_step(tmp_path)
+
+
+def test_garbage_between_header_and_trailer(tmp_path):
+    p = tmp_path / "garbage.step"
+    p.write_text("ISO-10303-21;\nHEADER;\nthis is ( not ; STEP\nENDSEC;\nEND-ISO-10303-21;\n")
+    with pytest.raises(CadImportError) as exc:
+        load_step(p)
+    assert str(p) in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_closed_shell_is_treated_as_a_solid():
+    m = load_step(MODELS / "bad" / "closed_shell.step")
+    assert len(m.solids) == 1
+    assert "closed shell treated as a solid" in m.solids[0].note
+    # its normals point out of the 10 mm cube
+    c = m.patches.control_points
+    p, ds, dt = patch_derivs(c, np.full(len(c), 0.5), np.full(len(c), 0.5))
+    n = m.patches.sign[:, None] * np.cross(ds, dt)
+    assert np.all(np.einsum("ij,ij->i", n, p) > 0)
+
+
+def test_free_face_next_to_a_solid_is_skipped_with_a_warning():
+    m = load_step(MODELS / "bad" / "solid_and_free_face.step")
+    assert len(m.solids) == 1 and len(m.faces) == 6
+    assert len(m.warnings) == 1 and "free surfaces" in m.warnings[0]
+
+
+# --- options and helpers -------------------------------------------------------------
+
+def test_tolerance_argument_drives_the_fit():
+    coarse = load_step(MODELS / "torus.step", tolerance=1e-2)
+    fine = load_step(MODELS / "torus.step", relative_tolerance=1e-8)
+    assert coarse.tolerance == 1e-2 and coarse.fit_error <= 1e-2
+    assert fine.tolerance == pytest.approx(1e-8 * fine.length_scale)
+    assert len(coarse.patches) < len(fine.patches)
+    for m in (coarse, fine):
+        assert dense_face_error(m, m.faces[0]) <= m.tolerance
+
+
+def test_solid_model_and_pickle(models):
+    m = models["assembly_two"]
+    assert [s.name for s in m.solids] == ["base", "post"]
+    assert [s.path for s in m.solids] == ["pair/base", "pair/post"]
+    one = m.solid_model(1)
+    assert len(one.solids) == 1 and one.solids[0].name == "post"
+    assert len(one.faces) == len(m.solids[1].face_indices)
+    assert np.all(one.patches.solid == 0)
+    assert set(np.unique(one.patches.face)) == set(range(len(one.faces)))
+    f = one.faces[0]
+    u, v = one.patch_uv([f.patch_slice.start], [0.5], [0.5])
+    assert one.face_contains([0], u, v).shape == (1,)
+    back = pickle.loads(pickle.dumps(m))
+    assert np.array_equal(back.patches.control_points, m.patches.control_points)
+    uv = m.patch_uv(range(5), [0.5] * 5, [0.5] * 5)
+    assert np.array_equal(back.face_contains(m.patches.face[:5], *uv),
+                          m.face_contains(m.patches.face[:5], *uv))
+
+
+def test_reference_values_are_consistent():
+    for name, e in REF["models"].items():
+        assert (MODELS / e["file"]).stat().st_size < 100_000
+        for entry in e["solids"] + [e["total"]]:
+            o = entry["occt"]
+            assert "VolumeProperties_s" in o["method"] and o["volume"] > 0
+            if "analytic" in entry:
+                a = entry["analytic"]
+                assert o["volume"] == pytest.approx(a["volume"], rel=1e-8), name
+                scale = np.abs(a["inertia_com"]).max()
+                assert np.allclose(o["inertia_com"], a["inertia_com"], rtol=0, atol=1e-6 * scale)
+                size = a["volume"] ** (1 / 3)
+                assert np.allclose(o["centre_of_mass"], a["centre_of_mass"], rtol=0,
+                                   atol=1e-9 * size + 1e-12 * np.abs(a["centre_of_mass"]).max())
+
+
+# --- real STEP files -----------------------------------------------------------------
+
+shared = pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/step is not here")
+
+
+def _extent(m):
+    p = m.patches.control_points.reshape(-1, 3)
+    return p.max(0) - p.min(0)
+
+
+@shared
+def test_shared_inch_file():
+    m = load_step(SHARED / "trimesh_base_interface_ap203_sw2018_inch.STEP")
+    assert m.file_unit == "inch" and m.unit == "mm"
+    assert [s.name for s in m.solids] == ["base_interface_AP203"]
+    assert len(m.faces) == 30 and m.warnings == []
+    assert np.allclose(np.sort(_extent(m)), [4.7625, 599.41, 638.67], rtol=1e-3)
+
+
+@shared
+def test_shared_metre_file():
+    m = load_step(SHARED / "foxtrot_cube_hole_onshape.step")
+    assert m.file_unit == "metre"
+    assert len(m.solids) == 1 and m.solids[0].name == "Part 1" and len(m.faces) == 7
+    assert np.allclose(_extent(m), [50.8, 25.4, 25.4], rtol=1e-9)
+
+
+@shared
+def test_shared_nested_assembly():
+    m = load_step(SHARED / "cadquery_nested_assembly_4boxes.step")
+    assert m.file_unit == "millimetre" and len(m.solids) == 4
+    assert [s.name for s in m.solids] == ["TOP_part", "SECOND_part", "BOTTOM_part",
+                                          "BOTTOM_part"]
+    assert m.solids[0].path == "CQ assembly/TOP/TOP_part"
+    assert m.solids[2].path.startswith("CQ assembly/TOP/SECOND/BOTTOM/BOTTOM_part")
+    assert len({s.path for s in m.solids}) == 4
+    # nested placements applied: the four boxes sit in different places
+    centres = [m.patches.control_points[m.patches.solid == k].reshape(-1, 3).mean(0)
+               for k in range(4)]
+    assert min(np.linalg.norm(a - b) for i, a in enumerate(centres) for b in centres[i + 1:]) > 0.5
+
+
+@shared
+def test_shared_freeform_screw():
+    m = load_step(SHARED / "build123d_M6x12_countersunk_screw.step")
+    assert m.file_unit == "millimetre" and len(m.solids) == 1 and len(m.faces) == 28
+    types = [f.surface_type for f in m.faces]
+    assert types.count("revolution") == 2 and types.count("bspline") == 6
+    assert types.count("cone") == 2 and types.count("cylinder") == 10
+    for f in m.faces:
+        assert dense_face_error(m, f) <= m.tolerance

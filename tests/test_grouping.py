@@ -1,0 +1,233 @@
+"""Crossings and spans on closed patch solids, against independent chord lengths."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solidray.allhits import all_hits, build_bvh
+from solidray.grouping import spans
+from solidray.patchset import PatchSet
+
+from reference import ray_patch_roots, random_rotation
+from solids import bulged_cube, cube, divergence_volume, flip, torus
+
+
+def box_chord(o, d, lo=(0, 0, 0), hi=(1, 1, 1)):
+    """Exact chord length of rays (t >= 0) through an axis-aligned box."""
+    d = d / np.linalg.norm(d, axis=1)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (np.asarray(lo) - o) / d
+        b = (np.asarray(hi) - o) / d
+    inside = (o >= lo) & (o <= hi)
+    a = np.where(d == 0, np.where(inside, -np.inf, np.inf), a)
+    b = np.where(d == 0, np.where(inside, np.inf, -np.inf), b)
+    t0 = np.maximum(np.minimum(a, b).max(axis=1), 0.0)
+    t1 = np.maximum(a, b).min(axis=1)
+    return np.where(t1 > t0, t1 - t0, 0.0)
+
+
+def root_chord(P, o, d):
+    """Chord length through closed patches from exact roots, alternating entry/exit."""
+    dn = d / np.linalg.norm(d)
+    ts = []
+    for p in P:
+        # only patches whose control-point box the ray meets can hold a root
+        lo, hi = p.min(axis=(0, 1)) - 1e-9, p.max(axis=(0, 1)) + 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (lo - o) / dn, (hi - o) / dn
+        a = np.where(dn == 0, np.where((o >= lo) & (o <= hi), -np.inf, np.inf), a)
+        b = np.where(dn == 0, np.where((o >= lo) & (o <= hi), np.inf, -np.inf), b)
+        if np.minimum(a, b).max() > np.maximum(a, b).min():
+            continue
+        for u, v, t in ray_patch_roots(p, o, dn, seeds=12):
+            ts.append(t)
+    ts = np.sort(ts)
+    if ts.size:  # roots on a shared patch edge appear twice
+        ts = ts[np.r_[True, np.diff(ts) > 1e-9]]
+    assert ts.size % 2 == 0, ts
+    return float(np.sum(ts[1::2] - ts[0::2]))
+
+
+def span_chord(s, n):
+    return np.bincount(s.ray, weights=s.t_exit - s.t_enter, minlength=n)
+
+
+def random_rays(rng, n, center, radius):
+    """Rays from a sphere around the solid through random points near it."""
+    a = rng.normal(size=(n, 3))
+    a /= np.linalg.norm(a, axis=1)[:, None]
+    o = center + 3.0 * radius * a
+    target = center + rng.uniform(-1, 1, (n, 3)) * radius
+    return o, target - o
+
+
+# ---------------------------------------------------------------------------------------
+# Robustness: many random rays, zero inconsistent
+
+
+@pytest.mark.parametrize("name", ["cube", "bulged", "torus"])
+def test_100k_random_rays_zero_inconsistent(name):
+    rng = np.random.default_rng({"cube": 1, "bulged": 2, "torus": 3}[name])
+    P = {"cube": cube, "bulged": bulged_cube, "torus": torus}[name]()
+    R = random_rotation(rng)
+    P = P @ R.T
+    lo, hi = P.min(axis=(0, 1, 2)), P.max(axis=(0, 1, 2))
+    o, d = random_rays(rng, 100_000, 0.5 * (lo + hi), 0.5 * np.linalg.norm(hi - lo))
+    s = spans(P, o, d, repair=False)
+    assert s.detected == 0 and len(s.inconsistent) == 0
+    assert len(s) > 20_000
+    # spot-check chords against exact roots
+    L = span_chord(s, len(o))
+    for r in rng.choice(len(o), 40, replace=False):
+        assert abs(L[r] - root_chord(P, o[r], d[r])) < 1e-9
+
+
+def test_cube_chords_exact_and_rotated():
+    rng = np.random.default_rng(4)
+    o, d = random_rays(rng, 5000, np.full(3, 0.5), 0.9)
+    s = spans(cube(), o, d)
+    np.testing.assert_allclose(span_chord(s, len(o)), box_chord(o, d), atol=1e-12)
+    R = random_rotation(rng)
+    sr = spans(cube() @ R.T, o @ R.T, d @ R.T)
+    np.testing.assert_allclose(span_chord(sr, len(o)), box_chord(o, d), atol=1e-12)
+
+
+def test_refine_off_is_chip_accuracy():
+    rng = np.random.default_rng(5)
+    o, d = random_rays(rng, 2000, np.full(3, 0.5), 0.9)
+    s = spans(bulged_cube(), o, d, refine=False, repair=False)
+    s1 = spans(bulged_cube(), o, d)
+    assert s1.detected == 0
+    # the chip alone leaves grazing rays with separate runs of boxes: detected, not integrated
+    assert len(np.unique(s.inconsistent)) < 0.02 * len(o)
+    ok = np.setdiff1d(np.arange(len(o)), s.inconsistent)
+    err = np.abs(span_chord(s, len(o)) - span_chord(s1, len(o)))[ok]
+    assert err.max() < 2 * 2.0 ** -21 * 1.5 * 2   # two crossings, each within a result box
+    assert err.max() > 1e-12                       # and the chip alone is not exact
+
+
+# ---------------------------------------------------------------------------------------
+# The stiff rays
+
+
+def test_rays_through_patch_edges_face_edges_and_vertices():
+    P = bulged_cube(0.2)
+    pts = np.array([[0.5, 0.0, 0.0], [1.0, 0.5, 1.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0],
+                    [0.0, 1.0, 0.3], [0.25, 0.0, 1.0]])
+    o = pts + np.array([[-0.3, -2.0, -1.5], [2.0, 0.3, 1.0], [-1.0, -1.2, -1.4],
+                        [1.3, 1.1, 1.2], [-1.5, 1.0, -0.2], [0.2, -1.0, 1.5]])
+    d = pts - o
+    s = spans(P, o, d)
+    assert s.detected == 0
+    L = span_chord(s, len(o))
+    for r in range(len(o)):
+        assert abs(L[r] - root_chord(P, o[r], d[r])) < 1e-9, r
+    # a ray through a vertex of the plain cube along the body diagonal
+    sv = spans(cube(), [[-1.0, -1.0, -1.0]], [[1.0, 1.0, 1.0]])
+    assert len(sv) == 1 and abs(sv.length[0] - np.sqrt(3)) < 1e-12
+
+
+def test_ray_lying_in_flat_face():
+    # along the top face z = 1 of the cube, and across it diagonally
+    o = np.array([[-0.5, 0.3, 1.0], [-0.5, -0.5, 1.0], [0.5, -1.0, 0.0]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    s = spans(cube(), o, d)
+    # a ray in the boundary plane touches: no volume, never inconsistent
+    assert len(s.inconsistent) == 0
+    assert np.all(span_chord(s, 3) < 1e-6)
+
+
+def test_ray_tangent_to_bulge_and_grazing_edge():
+    P = bulged_cube(0.3)
+    # the top bulge's highest point is at (0.5, 0.5, 1 + 0.3 * 9/16)
+    top = 1.0 + 0.3 * 0.5625
+    o = np.array([[-1.0, 0.5, top], [-1.0, 0.5, top - 1e-4], [-1.0, -1.0, 1.0 + 1e-7]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    s = spans(P, o, d)
+    assert len(s.inconsistent) == 0
+    L = span_chord(s, 3)
+    assert L[0] < 1e-3                                # tangent: touch, at most a sliver
+    assert abs(L[1] - root_chord(P, o[1], d[1])) < 1e-6
+    assert L[2] == pytest.approx(root_chord(P, o[2], d[2]), abs=1e-6)
+
+
+def test_rays_starting_inside_and_axis_parallel():
+    rng = np.random.default_rng(6)
+    o = rng.uniform(0.1, 0.9, (300, 3))
+    d = rng.normal(size=(300, 3))
+    d[:100] = np.eye(3)[rng.integers(0, 3, 100)] * rng.choice([-1, 1], (100, 1))
+    s = spans(bulged_cube(0.2), o, d)
+    assert s.detected == 0
+    L = span_chord(s, 300)
+    assert np.all(s.t_enter[np.isin(s.ray, np.arange(300))] >= 0)
+    for r in range(0, 300, 15):
+        dn = d[r] / np.linalg.norm(d[r])
+        ts = sorted(t for p in bulged_cube(0.2) for _, _, t in ray_patch_roots(p, o[r], dn, seeds=12))
+        assert abs(L[r] - ts[0]) < 1e-9, r            # inside: the span runs from 0 to the exit
+
+
+# ---------------------------------------------------------------------------------------
+# Several shells and solids
+
+
+def test_hollow_solid_nested_shells():
+    inner = flip(cube(lo=(0.3, 0.3, 0.3), size=0.4))
+    P = np.concatenate([cube(), inner])
+    assert divergence_volume(P) == pytest.approx(1 - 0.4 ** 3)
+    rng = np.random.default_rng(7)
+    o, d = random_rays(rng, 3000, np.full(3, 0.5), 0.9)
+    s = spans(P, o, d)
+    assert s.detected == 0
+    expect = box_chord(o, d) - box_chord(o, d, (0.3,) * 3, (0.7,) * 3)
+    np.testing.assert_allclose(span_chord(s, len(o)), expect, atol=1e-12)
+    assert np.bincount(s.ray).max() == 2
+
+
+def test_two_solids_touching_along_a_face():
+    P = np.concatenate([cube(), cube(lo=(1, 0, 0))])
+    ps = PatchSet.from_patches(P, solid=np.repeat([0, 1], 6))
+    rng = np.random.default_rng(8)
+    o, d = random_rays(rng, 3000, np.array([1.0, 0.5, 0.5]), 1.2)
+    s = spans(ps, o, d)
+    assert s.detected == 0 and s.n_solids == 2
+    for k, lo, hi in ((0, (0, 0, 0), (1, 1, 1)), (1, (1, 0, 0), (2, 1, 1))):
+        sel = s.solid == k
+        L = np.bincount(s.ray[sel], weights=s.length[sel], minlength=len(o))
+        np.testing.assert_allclose(L, box_chord(o, d, lo, hi), atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------
+# A cracked solid
+
+
+def test_cracked_solid_is_detected_and_never_integrated_silently():
+    gap = 1e-9
+    P = cube()
+    P[5, :, :, 0] += gap                 # the x = 1 face moves out: slots along its edges
+    ys = np.linspace(0.1, 0.9, 50)
+    # rays entering through the slot between the top face's edge and the moved face
+    pts = np.column_stack([np.full(50, 1.0 + gap / 2), ys, np.ones(50)])
+    d = np.tile([-1.0, 0.0, -1.0], (50, 1))
+    o = pts - 2.0 * d
+    s = spans(P, o, d, repair=False)
+    assert s.detected == 50 and len(np.unique(s.inconsistent)) == 50
+    assert len(s) == 0                    # nothing integrated
+    assert all(r for r in s.reason)
+    # repaired: re-cast from nudged origins, and then the chords are right
+    sr = spans(P, o, d)
+    assert sr.detected == 50 and sr.repaired + len(np.unique(sr.inconsistent)) == 50
+    assert sr.repaired > 0
+    ok = np.setdiff1d(np.arange(50), sr.inconsistent)
+    L = span_chord(sr, 50)[ok]
+    np.testing.assert_allclose(L, np.sqrt(2.0), atol=1e-6)
+    assert np.all(np.linalg.norm(sr.nudge[ok], axis=1) > 0)
+    # an uncracked cube: same rays, no inconsistency
+    assert spans(cube(), o, d).detected == 0
+
+
+def test_spans_reject_nearest_mode_and_bad_input():
+    from solidray.kernel import KernelConfig
+    with pytest.raises(ValueError, match="all-intersections"):
+        spans(cube(), [[0, 0, -1.0]], [[0, 0, 1.0]], KernelConfig(mode="nearest"))
+    with pytest.raises(ValueError):
+        spans(cube(), [[0, 0, np.nan]], [[0, 0, 1.0]])

@@ -1,0 +1,396 @@
+"""The chip: rounding bound, never losing a true intersection, nearest mode, stiff cases."""
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from solidray.allhits import all_hits
+from solidray.kernel import KernelConfig
+from solidray.kernel._chip import split_grid
+
+from reference import (bulged_patch, evaluate, flat_patch, random_rotation, ray_patch_roots,
+                       subpatch)
+
+CONFIGS = [KernelConfig(), KernelConfig(frame="world"), KernelConfig(bits=12),
+           KernelConfig(bits=24, stages=3), KernelConfig(bits=12, stages=2, frame="world")]
+IDS = ["L24-ray", "L24-world", "L12-ray", "L24-N3", "L12-N2-world"]
+
+
+def covered(h, roots, ray=0, patch=0):
+    """Indices of roots (u, v, t) not inside some result's parameter box and t-interval."""
+    sel = (h.ray == ray) & (h.patch == patch)
+    missing = []
+    for k, (u, v, t) in enumerate(roots):
+        ok = ((h.u0[sel] <= u) & (u <= h.u1[sel]) & (h.v0[sel] <= v) & (v <= h.v1[sel])
+              & (h.t_in[sel] <= t) & (t <= h.t_out[sel]))
+        if not ok.any():
+            missing.append(k)
+    return missing
+
+
+# ---------------------------------------------------------------------------------------
+# The rounding model
+
+
+def test_split_rounding_bound_against_exact_rationals():
+    """Each truncating halving stays within the documented one-sided bound 0 <= e <= 3 d."""
+    rng = np.random.default_rng(1)
+    q = rng.integers(0, 2 ** 48, (3, 4, 4)).astype(np.int64)
+    exact = [[[Fraction(int(q[c, i, j])) for j in range(4)] for i in range(4)] for c in range(3)]
+    g = np.empty((3, 7, 7), np.int64)
+    h = np.empty((7, 4), np.int64)
+
+    def exact_split(pts, a, b):
+        # exact de Casteljau on rationals, then pick quadrant (a, b)
+        def curve(p):
+            ab, bc, cd = (p[0] + p[1]) / 2, (p[1] + p[2]) / 2, (p[2] + p[3]) / 2
+            abc, bcd = (ab + bc) / 2, (bc + cd) / 2
+            m = (abc + bcd) / 2
+            return [p[0], ab, abc, m, bcd, cd, p[3]]
+        out = []
+        for c in range(3):
+            cols = [curve([pts[c][i][j] for i in range(4)]) for j in range(4)]   # 4 x 7
+            rows = [curve([cols[j][i] for j in range(4)]) for i in range(7)]     # 7 x 7
+            out.append([[rows[3 * a + i][3 * b + j] for j in range(4)] for i in range(4)])
+        return out
+
+    cur = q.copy()
+    worst = 0.0
+    for depth in range(1, 22):
+        a, b = rng.integers(0, 2, 2)
+        split_grid(cur, g, h)
+        cur = g[:, 3 * a:3 * a + 4, 3 * b:3 * b + 4].copy()
+        exact = exact_split(exact, a, b)
+        for c in range(3):
+            for i in range(4):
+                for j in range(4):
+                    e = exact[c][i][j] - int(cur[c, i, j])
+                    assert 0 <= e <= 3 * depth, (depth, float(e))
+                    worst = max(worst, float(e) / depth)
+    assert worst > 0.5  # the bound is not vacuous: truncation really happens
+
+
+# ---------------------------------------------------------------------------------------
+# Random patches and rays against an independent solver
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=IDS)
+def test_random_patches_every_true_intersection_is_found(cfg):
+    rng = np.random.default_rng(7)
+    n_roots = 0
+    for trial in range(25):
+        R = random_rotation(rng)
+        P = bulged_patch(rng, bulge=rng.uniform(-0.8, 0.8)) @ R.T
+        target = evaluate(P, rng.uniform(0, 1, 3), rng.uniform(0, 1, 3))[0]
+        o = target + rng.normal(size=(3, 3)) * 2.0
+        d = target - o + rng.normal(scale=0.05, size=(3, 3))
+        h = all_hits(P, o, d, cfg)
+        for r in range(3):
+            roots = ray_patch_roots(P, o[r], d[r])
+            n_roots += len(roots)
+            assert covered(h, roots, ray=r) == [], (trial, r, roots)
+    assert n_roots >= 60
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3], ids=IDS[:3])
+def test_results_lie_near_the_surface(cfg):
+    """Every result's subpatch is within its own box size of the ray point it reports."""
+    rng = np.random.default_rng(3)
+    P = bulged_patch(rng, bulge=0.5)
+    o = np.column_stack([rng.uniform(0, 1, 200), rng.uniform(0, 1, 200), np.full(200, 3.0)])
+    d = np.tile([0.1, 0.2, -1.0], (200, 1))
+    h = all_hits(P, o, d, cfg)
+    assert len(h) >= 80
+    dn = d[0] / np.linalg.norm(d[0])
+    for k in range(len(h)):
+        Q = subpatch(P, h.u0[k], h.u1[k], h.v0[k], h.v1[k])
+        size = np.linalg.norm(Q.max(axis=(0, 1)) - Q.min(axis=(0, 1)))
+        x = o[h.ray[k]] + h.t[k] * dn
+        dist = np.linalg.norm(Q.reshape(-1, 3) - x, axis=1).min()
+        assert dist <= 2.0 * size + 2.0 ** -cfg.bits * 4, (k, dist, size)
+        assert h.t_out[k] - h.t_in[k] <= 2.0 * size + 2.0 ** -cfg.bits * 4
+
+
+def test_result_depth_and_accuracy_termination():
+    P = bulged_patch()
+    o = np.array([[0.3, 0.4, 2.0]])
+    d = np.array([[0.0, 0.0, -1.0]])
+    h = all_hits(P, o, d, KernelConfig())
+    assert np.all(h.depth == 21)
+    ha = all_hits(P, o, d, KernelConfig(accuracy=1e-3))
+    assert len(ha) >= 1 and np.all(ha.depth < 21)
+    assert np.all(ha.t_out - ha.t_in < 2e-3)
+    # fewer subdivisions when the accuracy stops the search early
+    assert ha.subdivisions.sum() < h.subdivisions.sum()
+
+
+@pytest.mark.parametrize("frame", ["ray", "world"])
+def test_nearest_agrees_with_minimum_of_all_hits(frame):
+    rng = np.random.default_rng(11)
+    P = bulged_patch(rng, bulge=0.9)
+    # rays through the bulge from the side see it twice or more
+    o = np.column_stack([np.full(300, -1.0), rng.uniform(0, 1, 300), rng.uniform(0.0, 0.4, 300)])
+    d = np.column_stack([np.ones(300), rng.normal(scale=0.2, size=300), rng.normal(scale=0.1, size=300)])
+    ha = all_hits(P, o, d, KernelConfig(frame=frame))
+    hn = all_hits(P, o, d, KernelConfig(frame=frame, mode="nearest"))
+    multi = 0
+    for r in range(300):
+        a = ha.t_in[ha.ray == r]
+        n = hn.t_in[hn.ray == r]
+        assert len(n) == (1 if len(a) else 0)
+        if len(a):
+            assert n[0] == a.min()
+            multi += len(a) > 4
+    assert multi > 10
+    assert hn.nodes.sum() < ha.nodes.sum()
+
+
+def test_counters_and_normals():
+    P = flat_patch([0, 0, 0], [1, 0, 0], [0, 1, 0])
+    h = all_hits(P, [[0.3, 0.3, 1.0]], [[0, 0, -1.0]])
+    assert h.results[0] == len(h) >= 1
+    assert h.subdivisions[0] >= 21 and h.nodes[0] == 1 + 4 * h.subdivisions[0]
+    np.testing.assert_allclose(h.normal, np.tile([0, 0, 1.0], (len(h), 1)), atol=1e-12)
+    # orientation follows dS/du x dS/dv for a curved, rotated patch too
+    rng = np.random.default_rng(5)
+    R = random_rotation(rng)
+    Pc = bulged_patch(bulge=0.4) @ R.T
+    o = (np.array([0.5, 0.5, 2.0]) @ R.T)[None]
+    d = (np.array([0.01, 0.02, -1.0]) @ R.T)[None]
+    hc = all_hits(Pc, o, d)
+    _, Su, Sv = evaluate(Pc, hc.u, hc.v)
+    n = np.cross(Su, Sv)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    assert np.all(np.einsum("ij,ij->i", n, hc.normal) > 0.999)
+
+
+# ---------------------------------------------------------------------------------------
+# The stiff and extreme cases
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3], ids=IDS[:3])
+def test_ray_tangent_to_curved_patch(cfg):
+    # a cylinder-like bulge z = 1 - (2x - 1)^2 type profile; the ray skims the top z = max
+    P = bulged_patch(bulge=0.6)
+    us = np.linspace(0, 1, 2001)
+    S, Su, Sv = evaluate(P, np.full_like(us, 0.5), us)
+    top = S[np.argmax(S[:, 2])]
+    o = np.array([[top[0] - 2.0, top[1], top[2]]])
+    h = all_hits(P, o, [[1.0, 0, 0]], cfg)
+    assert len(h) >= 1
+    x = o[0] + h.t[:, None] * np.array([1.0, 0, 0])
+    assert np.all(np.abs(x[:, 0] - top[0]) < 0.25)
+
+
+def test_ray_through_silhouette_edge():
+    # the ray passes through the patch's own boundary curve, grazing it
+    P = bulged_patch(bulge=0.5)
+    edge, _, _ = evaluate(P, np.array([1.0]), np.array([0.5]))
+    o = edge[0] + np.array([0.0, 0.0, 3.0])
+    h = all_hits(P, o[None], [[0, 0, -1.0]])
+    roots = np.array([[1.0, 0.5, 3.0 - 0.0]])
+    roots[0, 2] = 3.0 - (o[2] - 3.0 - edge[0, 2]) - 0.0
+    roots[0, 2] = o[2] - edge[0, 2]
+    assert covered(h, roots) == []
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3], ids=IDS[:3])
+def test_ray_lying_in_planar_patch(cfg):
+    P = flat_patch([0, 0, 0], [1, 0, 0], [0, 1, 0])
+    h = all_hits(P, [[-0.5, 0.3, 0.0]], [[1.0, 0.0, 0.0]], cfg)
+    # the whole segment y = 0.3, x in [0, 1] lies in the patch: results tile t in [0.5, 1.5]
+    assert len(h) > 10
+    assert h.t_in.min() <= 0.5 + 1e-6 and h.t_out.max() >= 1.5 - 1e-6
+    order = np.argsort(h.t_in)
+    gaps = h.t_in[order][1:] - np.maximum.accumulate(h.t_out[order])[:-1]
+    assert gaps.max() <= 0.0
+    assert np.all((h.v0 <= 0.3) & (0.3 <= h.v1))
+    # about 2**D results: past max_results the pair is searched again, shallower, and counted
+    if 2 ** cfg.max_depth > cfg.max_results:
+        assert h.reduced[0] >= 1 and np.all(h.depth < cfg.max_depth)
+        assert len(h) <= cfg.max_results
+    else:
+        assert h.reduced[0] == 0 and np.all(h.depth == cfg.max_depth)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS[:3], ids=IDS[:3])
+def test_rays_through_corners_and_edges(cfg):
+    P = bulged_patch(np.random.default_rng(2), bulge=0.2)
+    pts = []
+    for u, v in [(0, 0), (1, 0), (0, 1), (1, 1), (0.5, 0), (0, 0.5), (1, 0.25), (0.75, 1), (0.5, 0.5)]:
+        pts.append(evaluate(P, np.array([float(u)]), np.array([float(v)]))[0][0])
+    pts = np.array(pts)
+    o = pts + np.array([0.2, -0.1, 2.0])
+    d = pts - o
+    h = all_hits(P, o, d, cfg)
+    for r, (u, v) in enumerate([(0, 0), (1, 0), (0, 1), (1, 1), (0.5, 0), (0, 0.5), (1, 0.25), (0.75, 1), (0.5, 0.5)]):
+        t = np.linalg.norm(d[r])
+        assert covered(h, [(u, v, t)], ray=r) == [], (u, v)
+
+
+@pytest.mark.parametrize("axis", range(3))
+@pytest.mark.parametrize("frame", ["ray", "world"])
+def test_axis_parallel_directions(axis, frame):
+    rng = np.random.default_rng(axis)
+    R = np.eye(3)[[axis, (axis + 1) % 3, (axis + 2) % 3]].T  # patch normal along `axis`
+    P = bulged_patch(rng, bulge=0.3) @ np.roll(np.eye(3), axis + 1, axis=1)
+    d = np.zeros((50, 3))
+    d[:, axis] = -1.0
+    o = rng.uniform(0.1, 0.9, (50, 3))
+    o[:, axis] = 5.0
+    h = all_hits(P, o, d, KernelConfig(frame=frame))
+    assert np.all(np.isfinite(h.t_in)) and np.all(np.isfinite(h.normal))
+    for r in range(50):
+        roots = ray_patch_roots(P, o[r], d[r])
+        assert covered(h, roots, ray=r) == []
+    assert len(np.unique(h.ray)) > 20
+    del R
+
+
+def test_degenerate_patches():
+    # a collapsed edge (sphere pole): all P[0, j] equal
+    P = bulged_patch(bulge=0.5)
+    P[0, :] = P[0, 0]
+    o = np.array([[0.0, 0.0, 2.0], [0.4, 0.5, 2.0]])
+    o[0] = P[0, 0] + [0.0, 0.0, 2.0]
+    h = all_hits(P, o, [[0, 0, -1.0], [0, 0, -1.0]])
+    for r in range(2):
+        assert covered(h, ray_patch_roots(P, o[r], [0, 0, -1.0]), ray=r) == []
+    assert np.any(h.ray == 0)
+    assert np.all(np.isfinite(h.normal))
+    # the ray through the pole touches ~2**D subpatches: searched again shallower
+    assert h.reduced[0] >= 1 and h.reduced[1] == 0
+    # all 16 points equal: a ray through the point finds it at once (the box is below the
+    # quantization step), zero normal, no NaN
+    Q = np.tile([1.0, 2.0, 3.0], (4, 4, 1))
+    hq = all_hits(Q, [[1.0, 2.0, 0.0], [1.0, 2.5, 0.0]], [[0, 0, 1.0], [0, 0, 1.0]])
+    assert np.any(hq.ray == 0) and not np.any(hq.ray == 1)
+    assert np.all(hq.depth == 1) and hq.subdivisions[0] == 1
+    assert np.all(np.abs(hq.t[hq.ray == 0] - 3.0) < 1e-6)
+    assert np.all(np.isfinite(hq.normal))
+    # a flat bilinear patch (twisted quadrilateral in a plane)
+    B = flat_patch([0, 0, 0], [1, 0.2, 0], [0.1, 1, 0])
+    hb = all_hits(B, [[0.5, 0.5, 1.0]], [[0, 0, -1.0]])
+    assert len(hb) >= 1 and np.allclose(hb.t, 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("frame", ["ray", "world"])
+def test_origin_inside_box(frame):
+    P = bulged_patch(bulge=0.8)
+    o = np.array([[0.5, 0.5, 0.1], [0.2, 0.7, 0.05]])
+    d = np.array([[0.0, 0.0, 1.0], [0.1, -0.2, 1.0]])
+    h = all_hits(P, o, d, KernelConfig(frame=frame))
+    for r in range(2):
+        roots = ray_patch_roots(P, o[r], d[r])
+        assert len(roots) == 1
+        assert covered(h, roots, ray=r) == []
+    # the reverse ray misses the bulge above it
+    hr = all_hits(P, o[:1], -d[:1], KernelConfig(frame=frame))
+    assert np.all(hr.t_out >= 0)
+    assert len(ray_patch_roots(P, o[0], -d[0])) == len(hr) == 0 or np.all(hr.t_in < 0.1)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-3, 1.0, 1e3, 1e6])
+@pytest.mark.parametrize("offset", [0.0, 1e6])
+def test_scales_and_far_from_origin(scale, offset):
+    rng = np.random.default_rng(13)
+    P0 = bulged_patch(rng, bulge=0.4)
+    shift = np.array([offset, -0.5 * offset, 0.25 * offset]) * scale
+    P = P0 * scale + shift
+    o0 = np.column_stack([rng.uniform(0.1, 0.9, 20), rng.uniform(0.1, 0.9, 20), np.full(20, 3.0)])
+    d = np.tile([0.05, -0.02, -1.0], (20, 1))
+    h = all_hits(P, o0 * scale + shift, d)
+    assert len(h) > 0
+    for r in range(20):
+        roots = ray_patch_roots(P0, o0[r], d[r])
+        roots[:, 2] *= scale
+        assert covered(h, roots, ray=r) == []
+        # the same relative accuracy at every scale: result centres within 2**-20
+        for u, v, t in roots:
+            sel = (h.ray == r) & (h.u0 <= u) & (u <= h.u1) & (h.v0 <= v) & (v <= h.v1)
+            assert np.abs(h.t[sel] - t).max() <= 2.0 ** -20 * scale
+
+
+def test_l12_against_l24():
+    rng = np.random.default_rng(17)
+    P = bulged_patch(rng, bulge=0.6)
+    o = np.column_stack([rng.uniform(0.1, 0.9, 100), rng.uniform(0.1, 0.9, 100), np.full(100, 3.0)])
+    d = np.tile([0.03, 0.07, -1.0], (100, 1))
+    h12 = all_hits(P, o, d, KernelConfig(bits=12))
+    h24 = all_hits(P, o, d, KernelConfig(bits=24))
+    assert np.all(h12.depth == 9) and np.all(h24.depth == 21)
+    err12, err24 = [], []
+    for r in range(100):
+        roots = ray_patch_roots(P, o[r], d[r])
+        if len(roots) == 0:
+            continue
+        for hh, err in ((h12, err12), (h24, err24)):
+            sel = hh.ray == r
+            err.append(np.abs(hh.t[sel][:, None] - roots[:, 2][None]).min())
+    # L=24 is about 2**12 times more accurate than L=12
+    assert len(err24) > 50
+    assert max(err24) < 1e-5 and max(err12) < 1e-2
+    assert np.median(err12) > 100 * np.median(err24)
+    assert h12.subdivisions.sum() < h24.subdivisions.sum()
+
+
+# ---------------------------------------------------------------------------------------
+# Interface
+
+
+def test_bad_input_raises_valueerror():
+    P = bulged_patch()
+    o = [[0.5, 0.5, 1.0]]
+    d = [[0, 0, -1.0]]
+    with pytest.raises(ValueError, match="shape"):
+        all_hits(np.zeros((2, 4, 3, 3)), o, d)
+    with pytest.raises(ValueError, match="NaN"):
+        bad = P.copy()
+        bad[1, 1, 1] = np.nan
+        all_hits(bad, o, d)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        all_hits(P, [[np.inf, 0, 0]], d)
+    with pytest.raises(ValueError, match="zero"):
+        all_hits(P, o, [[0, 0, 0.0]])
+    with pytest.raises(ValueError, match="shape"):
+        all_hits(P, [[0, 0]], [[0, 0]])
+    with pytest.raises(ValueError, match="bits"):
+        KernelConfig(bits=31)
+    with pytest.raises(ValueError, match="bits"):
+        KernelConfig(bits=7)
+    with pytest.raises(ValueError, match="max_depth"):
+        KernelConfig(max_depth=0)
+    with pytest.raises(ValueError, match="max_depth"):
+        KernelConfig(bits=12, max_depth=25)
+    with pytest.raises(ValueError, match="mode"):
+        KernelConfig(mode="first")
+    with pytest.raises(ValueError, match="accuracy"):
+        KernelConfig(accuracy=-1.0)
+    with pytest.raises(ValueError, match="accuracy"):
+        KernelConfig(accuracy=float("nan"))
+
+
+def test_deterministic_across_threads_and_chunks():
+    rng = np.random.default_rng(19)
+    P = np.stack([bulged_patch(rng, bulge=0.5) + [i, 0, 0] for i in range(5)])
+    o = np.column_stack([rng.uniform(0, 5, 700), rng.uniform(0, 1, 700), np.full(700, 2.0)])
+    d = np.column_stack([rng.normal(scale=0.1, size=700), rng.normal(scale=0.1, size=700), -np.ones(700)])
+    a = all_hits(P, o, d, threads=1, chunk=700)
+    b = all_hits(P, o, d, threads=2, chunk=37)
+    for f in ("ray", "patch", "u0", "v0", "t_in", "t_out", "depth", "normal", "nodes"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert np.all(np.diff(a.ray) >= 0)
+    same = np.diff(a.ray) == 0
+    assert np.all(np.diff(a.t_in)[same] >= 0)
+
+
+def test_direction_length_does_not_matter():
+    P = bulged_patch(bulge=0.5)
+    o = [[0.4, 0.6, 2.0]]
+    a = all_hits(P, o, [[0.1, 0.0, -1.0]])
+    b = all_hits(P, o, [[1e-200, 0.0, -1e-199]])
+    c = all_hits(P, o, [[1e200, 0.0, -1e201]])
+    np.testing.assert_array_equal(a.t_in, b.t_in)
+    np.testing.assert_array_equal(a.t_in, c.t_in)
