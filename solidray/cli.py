@@ -14,6 +14,7 @@ import sys
 COMMANDS = {
     "render-patch": ("solidray.render", "reproduce the paper's images of one bicubic patch"),
     "chip-estimate": ("solidray.chip_model", "the chip's speed and I/O estimates from measured subdivision counts"),
+    "show": ("solidray.viz", "draw a model's patches, rays, inside spans and result boxes (a window, or --screenshot OUT.png headless)"),
 }
 
 EXIT_BAD_INPUT = 2
