@@ -184,13 +184,15 @@ def split_grid(q, g, h):
 
 
 @njit(**JIT)
-def quadrant_boxes(g, pad_lo, pad_hi, stack_b, sp, rows, boxes):
-    """Padded boxes of the four quadrants of a split grid, clipped to their parent's box.
+def quadrant_tests(g, pad_lo, pad_hi, stack_b, sp, o, d, inv, widen, boxes, tt):
+    """Slab tests of the ray against the padded boxes of the four quadrants of a split grid.
 
-    The exact subpatch lies both in its padded box and in its parent's box, so clipping
-    keeps every true intersection and makes boxes nest (a child never pokes out of its
-    parent).  The minima and maxima are taken row by row over the two overlapping column
-    halves first, then over the rows of each quadrant: no branches, 264 min/max in all.
+    Axis by axis, each quadrant's extent is built only while the ray is still inside its
+    box along the axes done so far; the axes with a zero direction component go first
+    (in the ray's own frame those are the two across the ray: exact interval checks that
+    reject most quadrants before the third axis is looked at).  Each padded extent is
+    clipped to the parent's box: the exact subpatch lies in both, so clipping keeps every
+    true intersection and makes boxes nest (a child never pokes out of its parent).
 
     Parameters
     ----------
@@ -199,26 +201,54 @@ def quadrant_boxes(g, pad_lo, pad_hi, stack_b, sp, rows, boxes):
         Grid units subtracted from the minima and added to the maxima.
     stack_b : (S, 3, 3) float
         The stack's boxes; ``stack_b[sp, 0]`` and ``stack_b[sp, 1]`` are the parent's box.
-    rows : (2, 7, 2) int64
-        Scratch.
+    o, d, inv : (3,) float
+        Ray origin, direction, and ``1/d`` (0 where d is 0).
+    widen : float
+        Relative widening of each slab's t-interval (see :func:`slab`).
     boxes : (4, 2, 3) float
-        Output: the box of quadrant (a, b) is ``boxes[2 a + b]``.
+        Output: the box of quadrant (a, b) is ``boxes[2 a + b]`` (complete on a hit).
+    tt : (4, 2) float
+        Output: (t_in, t_out) per quadrant; t_in > t_out is a miss.
     """
-    for c in range(3):
-        for i in range(7):
-            for b in range(2):
-                j0 = 3 * b
-                rows[0, i, b] = min(min(g[c, i, j0], g[c, i, j0 + 1]), min(g[c, i, j0 + 2], g[c, i, j0 + 3]))
-                rows[1, i, b] = max(max(g[c, i, j0], g[c, i, j0 + 1]), max(g[c, i, j0 + 2], g[c, i, j0 + 3]))
-        plo = stack_b[sp, 0, c]
-        phi = stack_b[sp, 1, c]
-        for a in range(2):
-            i0 = 3 * a
-            for b in range(2):
-                lo = min(min(rows[0, i0, b], rows[0, i0 + 1, b]), min(rows[0, i0 + 2, b], rows[0, i0 + 3, b]))
-                hi = max(max(rows[1, i0, b], rows[1, i0 + 1, b]), max(rows[1, i0 + 2, b], rows[1, i0 + 3, b]))
-                boxes[2 * a + b, 0, c] = max(float(lo) - pad_lo, plo)
-                boxes[2 * a + b, 1, c] = min(float(hi) + pad_hi, phi)
+    for k in range(4):
+        tt[k, 0] = 0.0
+        tt[k, 1] = np.inf
+    for p in range(2):
+        for c in range(3):
+            # Pass 0: axes across the ray; pass 1: the others
+            if (p == 0) != (d[c] == 0.0):
+                continue
+            plo = stack_b[sp, 0, c]
+            phi = stack_b[sp, 1, c]
+            for k in range(4):
+                if tt[k, 0] > tt[k, 1]:
+                    continue
+                i0 = 3 * (k // 2)
+                j0 = 3 * (k % 2)
+                lo = g[c, i0, j0]
+                hi = lo
+                for i in range(i0, i0 + 4):
+                    for j in range(j0, j0 + 4):
+                        v = g[c, i, j]
+                        lo = min(lo, v)
+                        hi = max(hi, v)
+                flo = max(float(lo) - pad_lo, plo)
+                fhi = min(float(hi) + pad_hi, phi)
+                boxes[k, 0, c] = flo
+                boxes[k, 1, c] = fhi
+                if p == 0:
+                    if o[c] < flo or o[c] > fhi:
+                        tt[k, 0] = 1.0
+                        tt[k, 1] = 0.0
+                else:
+                    ta = (flo - o[c]) * inv[c]
+                    tb = (fhi - o[c]) * inv[c]
+                    lo_t = min(ta, tb)
+                    hi_t = max(ta, tb)
+                    lo_t -= abs(lo_t) * widen
+                    hi_t += abs(hi_t) * widen
+                    tt[k, 0] = max(tt[k, 0], lo_t)
+                    tt[k, 1] = min(tt[k, 1], hi_t)
 
 
 @njit(**JIT)
@@ -347,7 +377,7 @@ def workspace(max_depth):
             np.empty((3, 4, 4), np.int64), np.empty((4, 4, 3)),
             np.empty(max_depth + 1), np.zeros(max_depth + 1, np.bool_),
             np.empty((12, 3)), np.empty((4, 2, 3)), np.empty((4, 3)), np.empty(4, np.int64),
-            np.empty((3, 3)), np.empty((2, 7, 2), np.int64))
+            np.empty((3, 3)))
 
 
 @njit(**JIT)
@@ -386,7 +416,7 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
         Quadrant splits performed.
     """
     (stack_q, stack_m, stack_b, g, h, _q, _p, pad_hi, store, fs, kid_box, kid_t, kids_o,
-     _frame, rows) = ws
+     _frame) = ws
     inv = fs[0]
     om = fs[1]
     nrm = fs[2]
@@ -460,13 +490,14 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
         subdivisions += 1
         cd = depth + 1
         nk = 0
-        quadrant_boxes(g, pad_lo, pad_hi[cd], stack_b, sp, rows, kid_box)
+        quadrant_tests(g, pad_lo, pad_hi[cd], stack_b, sp, om, d, inv, widen, kid_box, kid_t)
         for a in range(2):
             for b in range(2):
                 nodes += 1
                 k = 2 * a + b
                 box = kid_box[k]
-                ti, to = slab(box, om, d, inv, widen)
+                ti = kid_t[k, 0]
+                to = kid_t[k, 1]
                 if ti > to:
                     continue
                 if nearest and ti > best_out:
@@ -508,8 +539,6 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
                 # Needs further testing: keep it for the stack
                 kids_o[nk] = k
                 kids_t[nk] = ti
-                kid_t[k, 0] = ti
-                kid_t[k, 1] = to
                 nk += 1
         if nk == 0:
             continue
