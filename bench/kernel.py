@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from solidray.allhits import all_hits  # noqa: E402
 from solidray.kernel import KernelConfig  # noqa: E402
 from solidray.kernel._chip import (  # noqa: E402
-    intersect_pair, quadrant_boxes, slab, split_grid, workspace)
+    intersect_pair, quadrant_tests, split_grid, workspace)
 
 from _baseline import baseline_rays  # noqa: E402
 
@@ -237,7 +237,7 @@ def kernel_rays(cp, origins, dirs, world, bits, guard, depth, stage_length, stag
     res_f = np.empty((1024, 5))
     for r in range(origins.shape[0]):
         n, nd, sb = intersect_pair(cp, origins[r], dirs[r], world, bits, guard, depth,
-                                   stage_length, stages, np.inf, False, ws, res_i, res_f)
+                                   stage_length, stages, 0.0, False, ws, res_i, res_f)
         out[r, 0] = n
         out[r, 1] = nd
         out[r, 2] = sb
@@ -331,8 +331,8 @@ def prof_split(qpool, n):
 
 @njit(**JIT)
 def prof_boxes(gpool, stack_b, o, d, pad_hi, n):
-    rows = np.empty((2, 7, 2), np.int64)
     boxes = np.empty((4, 2, 3))
+    tt = np.empty((4, 2))
     inv = np.empty(3)
     for c in range(3):
         inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
@@ -341,10 +341,9 @@ def prof_boxes(gpool, stack_b, o, d, pad_hi, n):
     acc = 0.0
     m = gpool.shape[0]
     for k in range(n):
-        quadrant_boxes(gpool[k % m], 3.0, pad_hi, stack_b, k % m, rows, boxes)
+        quadrant_tests(gpool[k % m], 3.0, pad_hi, stack_b, k % m, o, d, inv, widen, boxes, tt)
         for q in range(4):
-            ti, to = slab(boxes[q], o, d, inv, widen)
-            acc += to - ti
+            acc += tt[q, 1] - tt[q, 0]
     return acc
 
 
@@ -541,7 +540,7 @@ def main(argv=None):
     print("|---|---:|---:|---:|---:|")
     rest = 1.0
     rows = (("`split_grid` (one quadrant split)", med[2] / n, 1.0, ratio(t, 2, 0) / n),
-            ("`quadrant_boxes` + 4 x `slab`", med[3] / n, 1.0, ratio(t, 3, 0) / n),
+            ("`quadrant_tests` (4 quadrants)", med[3] / n, 1.0, ratio(t, 3, 0) / n),
             ("push one child (48 int64 copy, as in `search`)", med[4] / n, kids,
              ratio(t, 4, 0) / n))
     for name, t1, cnt, share in rows:
