@@ -9,6 +9,7 @@ about 10, 1,000 and 100,000 patches (BVH culling: cost follows the patches a ray
 from __future__ import annotations
 
 import argparse
+import glob
 import os
 import platform
 import sys
@@ -19,6 +20,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 from solidray.allhits import all_hits, build_bvh  # noqa: E402
+from solidray.cad_import import load_step  # noqa: E402
 from solidray.grouping import spans  # noqa: E402
 from reference import random_rotation  # noqa: E402
 from solids import bulged_cube, cube, flip, torus  # noqa: E402
@@ -63,6 +65,23 @@ def main():
         s = spans(P, o, d)
         print(f"| {name} | {args.rays} | {len(np.unique(s.ray))} | {s.detected} | {s.repaired} | "
               f"{len(np.unique(s.inconsistent))} |")
+
+    models = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "models", "*.step")))
+    shared = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "step")
+    models += sorted(glob.glob(os.path.join(shared, "*.[sS][tT][eE][pP]")))
+    print("\n| STEP model (trimmed) | patches | rays | rays hitting | inconsistent (first cast) | repaired | left | s |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for path in models:
+        m = load_step(path)
+        cp = m.patches.control_points
+        lo, hi = cp.min(axis=(0, 1, 2)), cp.max(axis=(0, 1, 2))
+        n = max(1000, args.rays // 20)
+        o, d = random_rays(rng, n, 0.5 * (lo + hi), 0.3 * np.linalg.norm(hi - lo))
+        t = time.perf_counter()
+        s = spans(m, o, d)
+        dt = time.perf_counter() - t
+        print(f"| {os.path.basename(path)} | {len(cp)} | {n} | {len(np.unique(s.ray))} | {s.detected} | "
+              f"{s.repaired} | {len(np.unique(s.inconsistent))} | {dt:.2f} |")
 
     print("\n| patches | rays | pairs tested by the chip / ray | all_hits rays/s | spans rays/s |")
     print("|---:|---:|---:|---:|---:|")

@@ -231,3 +231,23 @@ def test_spans_reject_nearest_mode_and_bad_input():
         spans(cube(), [[0, 0, -1.0]], [[0, 0, 1.0]], KernelConfig(mode="nearest"))
     with pytest.raises(ValueError):
         spans(cube(), [[0, 0, np.nan]], [[0, 0, 1.0]])
+
+
+# ---------------------------------------------------------------------------------------
+# Trimmed CAD models
+
+
+@pytest.mark.parametrize("name", ["box_with_holes", "plate_many_holes", "torus", "cone"])
+def test_cad_models_random_rays_consistent(name):
+    import os
+    from solidray.cad_import import load_step
+    path = os.path.join(os.path.dirname(__file__), "..", "models", f"{name}.step")
+    m = load_step(path)
+    cp = m.patches.control_points
+    lo, hi = cp.min(axis=(0, 1, 2)), cp.max(axis=(0, 1, 2))
+    rng = np.random.default_rng(9)
+    o, d = random_rays(rng, 3000, 0.5 * (lo + hi), 0.3 * np.linalg.norm(hi - lo))
+    s = spans(m, o, d, repair=False)
+    assert s.detected == 0
+    assert len(np.unique(s.ray)) > 1000
+    assert np.all(s.t_exit > s.t_enter)
