@@ -1357,3 +1357,108 @@ def _convert_solid(item, tol):
     if not out:
         raise ValueError("solid without faces")
     return {"faces": out, "inverted": inverted}
+
+
+# --------------------------------------------------------------------------------------
+# OCCT's own mass properties and tessellation: the references and the peer method that
+# solidray.massprops compares against (OCP stays in this module).
+# --------------------------------------------------------------------------------------
+
+def _freeform(solid) -> bool:
+    from OCP.GeomAbs import GeomAbs_Cone, GeomAbs_Cylinder, GeomAbs_Plane, GeomAbs_Sphere, \
+        GeomAbs_Torus
+    analytic = {GeomAbs_Plane, GeomAbs_Cylinder, GeomAbs_Cone, GeomAbs_Sphere, GeomAbs_Torus}
+    for f in _explore(solid, TopAbs_FACE):
+        if BRepAdaptor_Surface(TopoDS.Face_s(f)).GetType() not in analytic:
+            return True
+    return False
+
+
+def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict:
+    """OCCT's volume, centre of mass and inertia (about the centre of mass, global axes,
+    OCCT's sign convention) of solid ``index`` of a model from :func:`load_step`.
+
+    ``BRepGProp.VolumeProperties_s`` on the solid moved to its box centre (so a part far
+    from the origin loses no digits), the adaptive ``Eps`` variant where a face is
+    freeform, the plain Gauss one where all faces are planes, quadrics or tori (exact for
+    them), as ``models/make_models.py`` computes ``reference.json``.
+
+    Returns
+    -------
+    dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds.
+    """
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GProp import GProp_GProps
+    from OCP.gp import gp_Trsf
+    t0 = time.perf_counter()
+    solid = model.occt_solid(index)
+    box = Bnd_Box()
+    BRepBndLib.Add_s(solid, box)
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    c = np.array([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2])
+    shift = gp_Trsf()
+    shift.SetTranslation(gp_Vec(-c[0], -c[1], -c[2]))
+    moved = BRepBuilderAPI_Transform(solid, shift, True).Shape()
+    props = GProp_GProps()
+    if _freeform(solid):
+        BRepGProp.VolumeProperties_s(moved, props, eps, True)
+        method = f"BRepGProp.VolumeProperties_s(Eps={eps:g}, OnlyClosed=True)"
+    else:
+        BRepGProp.VolumeProperties_s(moved, props, True)
+        method = "BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss)"
+    m = props.MatrixOfInertia()
+    return {"volume": props.Mass(),
+            "center_of_mass": np.array(props.CentreOfMass().Coord()) + c,
+            "inertia": np.array([[m.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)]),
+            "method": method, "seconds": time.perf_counter() - t0}
+
+
+def occt_tessellation(model: "Model", index: int, tolerance: float, angular: float = 0.5):
+    """Triangles of solid ``index`` by OCCT's mesher (what cadquery's tessellate does).
+
+    Parameters
+    ----------
+    tolerance : float
+        Linear deflection (mm).
+    angular : float
+        Angular deflection (radians).
+
+    Returns
+    -------
+    vertices : (n, 3) float
+    triangles : (m, 3) int
+        Oriented outward (REVERSED faces flipped).
+    """
+    from OCP.BRepMesh import BRepMesh_IncrementalMesh
+    from OCP.BRepTools import BRepTools as _BT
+    solid = model.occt_solid(index)
+    _BT.Clean_s(solid)
+    BRepMesh_IncrementalMesh(solid, float(tolerance), False, float(angular), True)
+    verts, tris = [], []
+    offset = 0
+    for f in _explore(solid, TopAbs_FACE):
+        face = TopoDS.Face_s(f)
+        loc = TopLoc_Location()
+        tri = BRep_Tool.Triangulation_s(face, loc)
+        if tri is None:
+            continue
+        trsf = loc.Transformation()
+        nv = tri.NbNodes()
+        pts = np.empty((nv, 3))
+        for i in range(nv):
+            p = tri.Node(i + 1).Transformed(trsf)
+            pts[i] = (p.X(), p.Y(), p.Z())
+        nt = tri.NbTriangles()
+        t = np.empty((nt, 3), np.int64)
+        for i in range(nt):
+            t[i] = tri.Triangle(i + 1).Get()
+        t -= 1
+        if face.Orientation() == TopAbs_REVERSED:
+            t = t[:, ::-1]
+        verts.append(pts)
+        tris.append(t + offset)
+        offset += nv
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return np.concatenate(verts), np.concatenate(tris)

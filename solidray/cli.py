@@ -12,6 +12,8 @@ import sys
 
 # name -> (module, help); modules are imported only when their command runs
 COMMANDS = {
+    "massprops": ("solidray.massprops", "volume, centre of mass and inertia of a STEP file's solids by ray casting"),
+    "convergence": ("solidray.convergence", "error against run time, solidray vs trimesh on a tessellation, reference OCCT"),
     "render-patch": ("solidray.render", "reproduce the paper's images of one bicubic patch"),
     "chip-estimate": ("solidray.chip_model", "the chip's speed and I/O estimates from measured subdivision counts"),
     "show": ("solidray.viz", "draw a model's patches, rays, inside spans and result boxes (a window, or --screenshot OUT.png headless)"),

@@ -138,34 +138,65 @@ class Spans:
 # Patch evaluation (float64, vectorized)
 
 
-def patch_derivatives(cp, u, v):
+@njit(**JIT)
+def _eval_patches(cp, index, u, v, S, Su, Sv):
+    # Bernstein form of S, dS/du, dS/dv of patch index[k] at (u[k], v[k])
+    for k in range(u.shape[0]):
+        p = index[k]
+        x = u[k]
+        y = v[k]
+        bu = ((1 - x) ** 3, 3 * x * (1 - x) ** 2, 3 * x * x * (1 - x), x ** 3)
+        bv = ((1 - y) ** 3, 3 * y * (1 - y) ** 2, 3 * y * y * (1 - y), y ** 3)
+        du = (-3 * (1 - x) ** 2, 3 * (1 - x) ** 2 - 6 * x * (1 - x), 6 * x * (1 - x) - 3 * x * x, 3 * x * x)
+        dv = (-3 * (1 - y) ** 2, 3 * (1 - y) ** 2 - 6 * y * (1 - y), 6 * y * (1 - y) - 3 * y * y, 3 * y * y)
+        for c in range(3):
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            for i in range(4):
+                r0 = 0.0
+                r1 = 0.0
+                for j in range(4):
+                    q = cp[p, i, j, c]
+                    r0 += bv[j] * q
+                    r1 += dv[j] * q
+                s0 += bu[i] * r0
+                s1 += du[i] * r0
+                s2 += bu[i] * r1
+            S[k, c] = s0
+            Su[k, c] = s1
+            Sv[k, c] = s2
+
+
+def patch_derivatives(cp, u, v, index=None):
     """Point and first derivatives of patches at parameters.
 
     Parameters
     ----------
     cp : (n, 4, 4, 3) float
-        Control points of the patch of each query.
+        Control points of the patch of each query, or, with ``index``, of all patches.
     u, v : (n,) float
+    index : (n,) int, optional
+        Patch of each query in ``cp``.
 
     Returns
     -------
     S, Su, Sv : (n, 3) float
     """
-    u = np.asarray(u, float)[:, None]
-    v = np.asarray(v, float)[:, None]
-    bu = np.hstack([(1 - u) ** 3, 3 * u * (1 - u) ** 2, 3 * u ** 2 * (1 - u), u ** 3])
-    bv = np.hstack([(1 - v) ** 3, 3 * v * (1 - v) ** 2, 3 * v ** 2 * (1 - v), v ** 3])
-    du = np.hstack([-3 * (1 - u) ** 2, 3 * (1 - u) ** 2 - 6 * u * (1 - u), 6 * u * (1 - u) - 3 * u ** 2, 3 * u ** 2])
-    dv = np.hstack([-3 * (1 - v) ** 2, 3 * (1 - v) ** 2 - 6 * v * (1 - v), 6 * v * (1 - v) - 3 * v ** 2, 3 * v ** 2])
-    S = np.einsum("ni,nj,nijc->nc", bu, bv, cp)
-    Su = np.einsum("ni,nj,nijc->nc", du, bv, cp)
-    Sv = np.einsum("ni,nj,nijc->nc", bu, dv, cp)
+    cp = np.ascontiguousarray(cp, dtype=np.float64)
+    u = np.ascontiguousarray(u, dtype=np.float64).reshape(-1)
+    v = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
+    idx = np.arange(u.shape[0]) if index is None else np.ascontiguousarray(index, dtype=np.int64)
+    S = np.empty((u.shape[0], 3))
+    Su = np.empty_like(S)
+    Sv = np.empty_like(S)
+    _eval_patches(cp, idx, u, v, S, Su, Sv)
     return S, Su, Sv
 
 
-def _outward_normals(cp, sign, u, v, fallback):
+def _outward_normals(cp, index, sign, u, v, fallback):
     """Unit outward normals ``sign (Su x Sv)``; ``fallback`` where that vanishes (poles)."""
-    _, Su, Sv = patch_derivatives(cp, u, v)
+    _, Su, Sv = patch_derivatives(cp, u, v, index)
     n = np.cross(Su, Sv)
     nn = np.linalg.norm(n, axis=1)
     scale = np.linalg.norm(Su, axis=1) * np.linalg.norm(Sv, axis=1)
@@ -216,7 +247,7 @@ def _cluster(order, ray, patch, u0, u1, v0, v1, t_in, t_out):
     return label
 
 
-def _refine(cp, o, d, u, v, t, iterations):
+def _refine(cp, index, o, d, u, v, t, iterations):
     """Newton on S(u, v) - o - t d = 0 from the chip's averages.
 
     Returns the polished (u, v, t) where it converged (residual below
@@ -226,7 +257,7 @@ def _refine(cp, o, d, u, v, t, iterations):
     """
     uu, vv, tt = u.copy(), v.copy(), t.copy()
     for _ in range(iterations):
-        S, Su, Sv = patch_derivatives(cp, uu, vv)
+        S, Su, Sv = patch_derivatives(cp, uu, vv, index)
         F = S - o - tt[:, None] * d
         J = np.stack([Su, Sv, -d], axis=-1)
         det = np.linalg.det(J)
@@ -239,9 +270,10 @@ def _refine(cp, o, d, u, v, t, iterations):
         uu -= step[:, 0]
         vv -= step[:, 1]
         tt -= step[:, 2]
-    S, _, _ = patch_derivatives(cp, uu, vv)
+    S, _, _ = patch_derivatives(cp, uu, vv, index)
     res = np.linalg.norm(S - o - tt[:, None] * d, axis=1)
-    size = np.linalg.norm(cp.max(axis=(1, 2)) - cp.min(axis=(1, 2)), axis=1)
+    size_all = np.linalg.norm(cp.max(axis=(1, 2)) - cp.min(axis=(1, 2)), axis=1)
+    size = size_all[index]
     good = (np.isfinite(res) & (res <= tolerances.NEWTON_RESIDUAL_REL * size)
             & (np.abs(uu - 0.5) < 1.0) & (np.abs(vv - 0.5) < 1.0))
     return np.where(good, uu, u), np.where(good, vv, v), np.where(good, tt, t), good
@@ -443,7 +475,7 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     d = np.asarray(directions, float)
     keep = np.ones(m, bool)
     if refine:
-        iu, iv, it, conv = _refine(cp_all[i_patch], o[i_ray], d[i_ray], iu, iv, it,
+        iu, iv, it, conv = _refine(cp_all, i_patch, o[i_ray], d[i_ray], iu, iv, it,
                                    tolerances.NEWTON_STEPS)
         # A grazing ray can hit several separate runs of padded boxes near one crossing;
         # they all polish to the same root, so the root joins their t-intervals.
@@ -451,7 +483,7 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
         tbox[conv, 1] = np.maximum(tbox[conv, 1], it[conv] + band)
         # A polished root off the patch's domain (by more than the band) is no hit: the
         # ray only passed through the chip's padding.  This is what lets a crack show.
-        _, Su, Sv = patch_derivatives(cp_all[i_patch], np.clip(iu, 0, 1), np.clip(iv, 0, 1))
+        _, Su, Sv = patch_derivatives(cp_all, np.clip(iu, 0, 1), np.clip(iv, 0, 1), i_patch)
         with np.errstate(divide="ignore"):
             su = band / np.linalg.norm(Su, axis=1)
             sv = band / np.linalg.norm(Sv, axis=1)
@@ -477,7 +509,7 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     res_keep = keep[inter_of]
     r_idx = np.nonzero(res_keep)[0]
     r_patch = hits.patch[r_idx]
-    nrm = _outward_normals(cp_all[r_patch], patches.sign[r_patch].astype(float), hits.u[r_idx],
+    nrm = _outward_normals(cp_all, r_patch, patches.sign[r_patch].astype(float), hits.u[r_idx],
                            hits.v[r_idx], hits.normal[r_idx])
     cosd = np.einsum("ij,ij->i", nrm, d[hits.ray[r_idx]])
     side = np.where(cosd < -tolerances.GRAZING_COS, 1, np.where(cosd > tolerances.GRAZING_COS, -1, 0))
@@ -496,7 +528,7 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     np.minimum.at(g_lo, g_of[korder], tbox[korder, 0])
     np.maximum.at(g_hi, g_of[korder], tbox[korder, 1])
     fp = i_patch[g_first]
-    gn = _outward_normals(cp_all[fp], patches.sign[fp].astype(float), iu[g_first], iv[g_first],
+    gn = _outward_normals(cp_all, fp, patches.sign[fp].astype(float), iu[g_first], iv[g_first],
                           hits.normal[first[g_first]])
     return Crossings(ray=i_ray[g_first], solid=i_solid[g_first], patch=fp, t=g_t, t_lo=g_lo,
                      t_hi=g_hi, kind=net, u=iu[g_first], v=iv[g_first], normal=gn)

@@ -147,8 +147,12 @@ MASSPROPS_PLANE_PAD_REL = 1e-9
 MASSPROPS_START_REL = 1e-2
 
 #: Chip depth when Newton polishes every crossing (refine=True): the chip only has to
-#: separate crossings and certify brackets for Newton.  Chosen by measurement
-#: (bench/massprops.py --depths): shallower depths leave more inconsistent rays.
+#: separate crossings and certify brackets for Newton.  Measured (bench/massprops.py
+#: --depths, and capped 1e-6 runs): at tolerance 1e-2 D >= 12 leaves no inconsistent ray
+#: and matches D = 21 to 2e-8 at 0.6-0.9x the time, but once refinement concentrates rays
+#: at silhouettes and edges D = 12 leaves inconsistent rays (150k-ray runs: box_with_holes
+#: 5, loft 81, tiny_part 74; volume errors 4e-5..2e-4) where D = 21 leaves none (errors
+#: 3e-7..4e-6) for 1.2-1.6x the time.  So the chip keeps its full depth.
 MASSPROPS_REFINED_DEPTH = 21
 
 #: |n . d| below this counts as this in the per-crossing t error bounds (error/|n . d|);
@@ -170,9 +174,16 @@ MASSPROPS_MAX_LEVEL = 18
 #: is trusted).
 MASSPROPS_STRUCTURE_LEVELS = 6
 
-#: Ray budget per solid; past it refinement stops and the result says it did not converge.
-MASSPROPS_MAX_RAYS = 4_000_000
+#: Ray budget per solid; past it refinement stops and the result says it did not converge
+#: (its error estimate is then larger than the tolerance, and reported).  300,000 rays is
+#: 5-30 s per solid on a 2-core machine at 15-100 us per ray (bench/massprops.py); raise it
+#: with ``max_rays`` / ``--max-rays`` for tighter tolerances.
+MASSPROPS_MAX_RAYS = 300_000
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
 #: miss entirely must not get a zero scale).
 MASSPROPS_MIN_VOLUME_REL = 1e-12
+
+#: Rays per call of the span finder: bounds the memory of the chip's result lists (a ray
+#: grazing a silhouette at depth 21 returns thousands of results).
+MASSPROPS_CAST_BLOCK = 8192

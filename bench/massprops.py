@@ -1,0 +1,97 @@
+"""Benchmark of solidray.massprops against OCCT on every models/ part; not a test.
+
+    python bench/massprops.py [--tolerance 1e-6] [--max-rays N] [--threads T] [MODEL ...]
+    python bench/massprops.py --depths [--tolerance 1e-3] [MODEL ...]
+
+Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
+rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
+own estimates: volume / V, centre of mass / bbox diagonal, inertia (Frobenius) / largest
+principal moment.  ``ok`` says whether the errors meet the targets of issue 5 (1e-6, 1e-6,
+1e-5) and ``bound`` whether every estimate is at least the actual error.  The target of
+2 s per part is checked in the last column.
+
+``--depths`` runs one tolerance at several chip depths D (refine=True) and reports time,
+rays and inconsistent rays: the measurement behind ``MASSPROPS_REFINED_DEPTH``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from solidray.cad_import import load_step  # noqa: E402
+from solidray.kernel import KernelConfig  # noqa: E402
+from solidray.massprops import mass_properties  # noqa: E402
+
+REF = json.loads((ROOT / "models" / "reference.json").read_text())
+
+
+def errors(p, name, diag):
+    r = REF["models"][name]["total"]["occt"]
+    V, c, I = r["volume"], np.array(r["centre_of_mass"]), np.array(r["inertia_com"])
+    lmax = float(np.linalg.eigvalsh(I).max())
+    act = (abs(p.volume - V) / V, float(np.linalg.norm(p.center_of_mass - c)) / diag,
+           float(np.linalg.norm(p.inertia - I)) / lmax)
+    ee = p.error_estimate
+    est = (ee["volume"] / V, ee["center_of_mass"] / diag, ee["inertia"] / lmax)
+    return act, est
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("models", nargs="*")
+    ap.add_argument("--tolerance", type=float, default=1e-6)
+    ap.add_argument("--max-rays", type=int, default=None, help="ray budget per solid")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--depths", action="store_true", help="measure the chip depth instead")
+    args = ap.parse_args(argv)
+    names = args.models or sorted(REF["models"])
+    warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
+    mass_properties(warm, 1e-1)   # numba cache, thread pool
+    if args.depths:
+        print(f"tolerance {args.tolerance:g}, refine=True; lengths mm")
+        print(f"{'model':18s} {'D':>3s} {'s':>7s} {'rays':>8s} {'incons':>6s} {'repair':>6s} "
+              f"{'vol err':>9s} {'vol est':>9s}")
+        for name in names:
+            model = load_step(ROOT / "models" / REF["models"][name]["file"])
+            for D in (8, 10, 12, 14, 16, 21):
+                mp = mass_properties(model, args.tolerance, config=KernelConfig(max_depth=D),
+                                     threads=args.threads, max_rays=args.max_rays)
+                act, est = errors(mp.total, name, model.length_scale)
+                print(f"{name:18s} {D:3d} {mp.seconds:7.2f} {mp.total.rays:8d} "
+                      f"{mp.total.inconsistent_rays:6d} {mp.total.repaired_rays:6d} "
+                      f"{act[0]:9.2e} {est[0]:9.2e}", flush=True)
+        return
+    print(f"tolerance {args.tolerance:g}; errors relative (volume/V, centre/diag, inertia/I_max); "
+          f"targets 1e-6, 1e-6, 1e-5 and 2 s")
+    head = (f"{'model':18s} {'P':>5s} {'s':>7s} {'rays':>8s} {'cells':>6s} {'lvl':>3s} "
+            f"{'inc/rep':>7s} {'vol err':>8s} {'(est)':>8s} {'com err':>8s} {'(est)':>8s} "
+            f"{'I err':>8s} {'(est)':>8s} {'ok':>3s} {'bound':>5s} {'<=2s':>4s}")
+    print(head)
+    print("-" * len(head))
+    for name in names:
+        model = load_step(ROOT / "models" / REF["models"][name]["file"])
+        t0 = time.perf_counter()
+        mp = mass_properties(model, args.tolerance, threads=args.threads, max_rays=args.max_rays)
+        sec = time.perf_counter() - t0
+        p = mp.total
+        act, est = errors(p, name, model.length_scale)
+        ok = act[0] <= 1e-6 and act[1] <= 1e-6 and act[2] <= 1e-5
+        bound = all(a <= e for a, e in zip(act, est))
+        conv = "" if p.converged else " (not converged)"
+        print(f"{name:18s} {p.patches:5d} {sec:7.2f} {p.rays:8d} {p.cells:6d} {p.max_level:3d} "
+              f"{p.inconsistent_rays:3d}/{p.repaired_rays:<3d} {act[0]:8.1e} {est[0]:8.1e} "
+              f"{act[1]:8.1e} {est[1]:8.1e} {act[2]:8.1e} {est[2]:8.1e} "
+              f"{'yes' if ok else 'no':>3s} {'yes' if bound else 'NO':>5s} "
+              f"{'yes' if sec <= 2 else 'no':>4s}{conv}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
