@@ -22,9 +22,7 @@ from numba import njit
 JIT = dict(cache=True, nogil=True)
 
 # Stack entries beyond 3 D + 1 are never needed (each pop pushes at most 4 children).
-# Result rows: (iu, iv, depth, t_in, t_out, nx, ny, nz) split into an int and a float table.
-RES_INT = 3
-RES_FLT = 5
+# Result rows (iu, iv, depth) and (t_in, t_out, nx, ny, nz) go to an int and a float table.
 
 
 @njit(**JIT)
