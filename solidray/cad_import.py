@@ -41,6 +41,7 @@ import numpy as np
 from numba import njit
 
 from . import tolerances
+from .bezier import grid_points as bezier_eval
 from .patchset import PatchSet
 from .tolerances import length_scale
 
@@ -348,30 +349,6 @@ class Model:
 # --------------------------------------------------------------------------------------
 # Bezier / Hermite maths (numpy, no OCCT)
 # --------------------------------------------------------------------------------------
-
-def bernstein3(s):
-    """Cubic Bernstein basis at s: (n,) float -> (n, 4) float."""
-    s = np.asarray(s, dtype=np.float64)
-    r = 1.0 - s
-    return np.stack([r * r * r, 3.0 * s * r * r, 3.0 * s * s * r, s * s * s], axis=-1)
-
-
-def bezier_eval(control_points, s, t):
-    """Bicubic patches on a tensor sample grid.
-
-    Parameters
-    ----------
-    control_points : (P, 4, 4, 3) float
-    s : (a,) float
-    t : (b,) float
-
-    Returns
-    -------
-    (P, a, b, 3) float
-    """
-    return np.einsum("ai,bj,pijk->pabk", bernstein3(s), bernstein3(t), control_points,
-                     optimize=True)
-
 
 def hermite_patches(S, Su, Sv, Suv, ug, vg):
     """Bicubic Hermite patches of a tensor grid of surface samples, as Bezier nets.

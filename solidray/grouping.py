@@ -33,6 +33,7 @@ from numba import njit
 
 from . import tolerances
 from .allhits import Hits, all_hits, build_bvh, check_rays
+from .bezier import patch_derivatives
 from .kernel import KernelConfig
 from .kernel._chip import JIT
 from .patchset import PatchSet
@@ -136,62 +137,6 @@ class Spans:
 
 # ---------------------------------------------------------------------------------------
 # Patch evaluation (float64, vectorized)
-
-
-@njit(**JIT)
-def _eval_patches(cp, index, u, v, S, Su, Sv):
-    # Bernstein form of S, dS/du, dS/dv of patch index[k] at (u[k], v[k])
-    for k in range(u.shape[0]):
-        p = index[k]
-        x = u[k]
-        y = v[k]
-        bu = ((1 - x) ** 3, 3 * x * (1 - x) ** 2, 3 * x * x * (1 - x), x ** 3)
-        bv = ((1 - y) ** 3, 3 * y * (1 - y) ** 2, 3 * y * y * (1 - y), y ** 3)
-        du = (-3 * (1 - x) ** 2, 3 * (1 - x) ** 2 - 6 * x * (1 - x), 6 * x * (1 - x) - 3 * x * x, 3 * x * x)
-        dv = (-3 * (1 - y) ** 2, 3 * (1 - y) ** 2 - 6 * y * (1 - y), 6 * y * (1 - y) - 3 * y * y, 3 * y * y)
-        for c in range(3):
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            for i in range(4):
-                r0 = 0.0
-                r1 = 0.0
-                for j in range(4):
-                    q = cp[p, i, j, c]
-                    r0 += bv[j] * q
-                    r1 += dv[j] * q
-                s0 += bu[i] * r0
-                s1 += du[i] * r0
-                s2 += bu[i] * r1
-            S[k, c] = s0
-            Su[k, c] = s1
-            Sv[k, c] = s2
-
-
-def patch_derivatives(cp, u, v, index=None):
-    """Point and first derivatives of patches at parameters.
-
-    Parameters
-    ----------
-    cp : (n, 4, 4, 3) float
-        Control points of the patch of each query, or, with ``index``, of all patches.
-    u, v : (n,) float
-    index : (n,) int, optional
-        Patch of each query in ``cp``.
-
-    Returns
-    -------
-    S, Su, Sv : (n, 3) float
-    """
-    cp = np.ascontiguousarray(cp, dtype=np.float64)
-    u = np.ascontiguousarray(u, dtype=np.float64).reshape(-1)
-    v = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
-    idx = np.arange(u.shape[0]) if index is None else np.ascontiguousarray(index, dtype=np.int64)
-    S = np.empty((u.shape[0], 3))
-    Su = np.empty_like(S)
-    Sv = np.empty_like(S)
-    _eval_patches(cp, idx, u, v, S, Su, Sv)
-    return S, Su, Sv
 
 
 def _outward_normals(cp, index, sign, u, v, fallback):

@@ -74,6 +74,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .bezier import grid_derivatives
+
 from . import tolerances
 from .allhits import build_bvh, check_patches
 from .kernel import KernelConfig
@@ -836,13 +838,10 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
     if cp.shape[0] == 0:
         return np.zeros(10)
     g, w = _gauss(4)
-    from .grouping import patch_derivatives
     P = cp.shape[0]
-    uu = np.repeat(g, 4)
-    vv = np.tile(g, 4)
-    ww = np.repeat(w, 4) * np.tile(w, 4)
-    _, Su, Sv = patch_derivatives(np.repeat(cp, 16, axis=0), np.tile(uu, P), np.tile(vv, P))
-    area = (np.linalg.norm(np.cross(Su, Sv), axis=1) * np.tile(ww, P)).reshape(P, 16).sum(axis=1)
+    # 4 x 4 Gauss rule on every patch's tensor grid
+    _, Su, Sv = grid_derivatives(cp, g, g)
+    area = (np.linalg.norm(np.cross(Su, Sv), axis=-1) * np.outer(w, w)).reshape(P, 16).sum(axis=1)
     err = np.asarray([fit_error_of_face(f) for f in patches.face], float)
     loc = np.abs((cp.reshape(P, 16, 3) - frame.center) @ frame.axes.T)
     ext = loc.max(axis=1)            # (P, 3): max |a|, |b|, |t| about c

@@ -14,9 +14,9 @@ the patch's projection is then the window's side, 400 pixels.
 """
 from __future__ import annotations
 
-from math import comb
-
 import numpy as np
+
+from .bezier import grid_points
 
 #: Image size of the paper's figures.
 IMAGE_SIZE = 400
@@ -53,22 +53,6 @@ def ridge_patch() -> np.ndarray:
     return P
 
 
-def bernstein(t) -> np.ndarray:
-    """(..., 4) float: the cubic Bernstein polynomials at ``t`` ((...) float)."""
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    k = np.arange(4)
-    return np.array([comb(3, i) for i in k]) * t ** k * (1.0 - t) ** (3 - k)
-
-
-def evaluate(patch, u, v) -> np.ndarray:
-    """(..., 3) float: points of the bicubic Bezier ``patch`` ((4, 4, 3) float) at (u, v).
-
-    ``u`` and ``v`` are (...) float arrays of the same shape; ``patch[i, j]`` multiplies
-    ``B_i(u) B_j(v)``.
-    """
-    return np.einsum("...i,...j,ijc->...c", bernstein(u), bernstein(v), np.asarray(patch, float))
-
-
 def camera(patch=None, eye=EYE):
     """Pinhole camera at ``eye`` whose square window the patch just spans.
 
@@ -100,8 +84,7 @@ def camera(patch=None, eye=EYE):
     if e.shape != (3,) or not np.all(np.isfinite(e)):
         raise ValueError(f"eye must be a finite 3-vector, got {eye!r}")
     s = np.linspace(0.0, 1.0, FIT_SAMPLES)
-    uu, vv = np.meshgrid(s, s, indexing="ij")
-    pts = np.concatenate([evaluate(p, uu, vv).reshape(-1, 3) for p in P])
+    pts = grid_points(P, s, s).reshape(-1, 3)
     fwd = pts.mean(axis=0) - e
     fwd /= np.linalg.norm(fwd)
     right = np.cross(fwd, [0.0, 0.0, 1.0])

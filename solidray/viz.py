@@ -41,6 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .bezier import grid_derivatives, subpatch
+from .bezier import subpatch as subpatch_control_points  # public name of the viewer's API
+
 __all__ = ["COLORS", "DEFAULT_RAYS", "RAY_DIRECTION", "View", "VizError", "choose_rays",
            "subpatch_control_points", "subpatch_boxes", "surface_mesh", "show",
            "add_arguments", "run"]
@@ -103,65 +106,9 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
-def _bernstein(s):
-    """(n,) -> (n, 4) cubic Bernstein basis and (n, 4) its derivative."""
-    s = np.asarray(s, dtype=np.float64)
-    r = 1.0 - s
-    b = np.stack([r * r * r, 3.0 * s * r * r, 3.0 * s * s * r, s * s * s], axis=-1)
-    db = np.stack([-3.0 * r * r, 3.0 * r * r - 6.0 * s * r, 6.0 * s * r - 3.0 * s * s,
-                   3.0 * s * s], axis=-1)
-    return b, db
-
-
-def _segment_matrix(a, b):
-    """(n, 4, 4): rows map a cubic's Bezier control points on [0, 1] to those on [a, b].
-
-    Row k is the blossom of the Bernstein basis at (a, ..., a, b, ..., b) with k b's:
-    the control points of the segment are the blossom values ``P(a,a,a), P(a,a,b),
-    P(a,b,b), P(b,b,b)``.
-    """
-    a = np.asarray(a, dtype=np.float64).reshape(-1)
-    b = np.asarray(b, dtype=np.float64).reshape(-1)
-    m = np.empty((a.shape[0], 4, 4))
-    for k in range(4):
-        args = [a] * (3 - k) + [b] * k
-        t1, t2, t3 = args
-        r1, r2, r3 = 1.0 - t1, 1.0 - t2, 1.0 - t3
-        m[:, k, 0] = r1 * r2 * r3
-        m[:, k, 1] = t1 * r2 * r3 + r1 * t2 * r3 + r1 * r2 * t3
-        m[:, k, 2] = t1 * t2 * r3 + t1 * r2 * t3 + r1 * t2 * t3
-        m[:, k, 3] = t1 * t2 * t3
-    return m
-
-
-def subpatch_control_points(control_points, u0, u1, v0, v1) -> np.ndarray:
-    """Control points of subpatches ``[u0, u1] x [v0, v1]`` of bicubic patches.
-
-    Parameters
-    ----------
-    control_points : (n, 4, 4, 3) float
-        One patch per subpatch (index the patch set by the results' ``patch`` first).
-    u0, u1, v0, v1 : (n,) float
-        The subpatches' parameter boxes on their patches.
-
-    Returns
-    -------
-    (n, 4, 4, 3) float
-        The subpatch as a bicubic patch of its own (blossoming, exact up to rounding):
-        evaluating it at (s, t) equals evaluating the patch at
-        ``(u0 + s (u1 - u0), v0 + t (v1 - v0))``.
-    """
-    cp = np.asarray(control_points, dtype=np.float64)
-    if cp.ndim == 3:
-        cp = cp[None]
-    mu = _segment_matrix(u0, u1)
-    mv = _segment_matrix(v0, v1)
-    return np.einsum("nki,nlj,nijc->nklc", mu, mv, cp, optimize=True)
-
-
 def subpatch_boxes(control_points, u0, u1, v0, v1):
     """Bounding boxes of the subpatches' control points: ((n, 3) lo, (n, 3) hi)."""
-    sub = subpatch_control_points(control_points, u0, u1, v0, v1)
+    sub = subpatch(control_points, u0, u1, v0, v1)
     return sub.min(axis=(1, 2)), sub.max(axis=(1, 2))
 
 
@@ -173,11 +120,7 @@ def _patch_grid(cp, cells):
     """
     s = np.linspace(0.0, 1.0, cells[0] + 1)
     t = np.linspace(0.0, 1.0, cells[1] + 1)
-    bs, dbs = _bernstein(s)
-    bt, dbt = _bernstein(t)
-    pts = np.einsum("ai,bj,pijk->pabk", bs, bt, cp, optimize=True)
-    ds = np.einsum("ai,bj,pijk->pabk", dbs, bt, cp, optimize=True)
-    dt = np.einsum("ai,bj,pijk->pabk", bs, dbt, cp, optimize=True)
+    pts, ds, dt = grid_derivatives(cp, s, t)
     return s, t, pts, np.cross(ds, dt)
 
 

@@ -190,9 +190,7 @@ def test_ray_through_silhouette_edge():
     edge, _, _ = evaluate(P, np.array([1.0]), np.array([0.5]))
     o = edge[0] + np.array([0.0, 0.0, 3.0])
     h = all_hits(P, o[None], [[0, 0, -1.0]])
-    roots = np.array([[1.0, 0.5, 3.0 - 0.0]])
-    roots[0, 2] = 3.0 - (o[2] - 3.0 - edge[0, 2]) - 0.0
-    roots[0, 2] = o[2] - edge[0, 2]
+    roots = np.array([[1.0, 0.5, o[2] - edge[0, 2]]])
     assert covered(h, roots) == []
 
 
@@ -234,7 +232,7 @@ def test_rays_through_corners_and_edges(cfg):
 @pytest.mark.parametrize("frame", ["ray", "world"])
 def test_axis_parallel_directions(axis, frame):
     rng = np.random.default_rng(axis)
-    R = np.eye(3)[[axis, (axis + 1) % 3, (axis + 2) % 3]].T  # patch normal along `axis`
+    # patch normal along `axis`
     P = bulged_patch(rng, bulge=0.3) @ np.roll(np.eye(3), axis + 1, axis=1)
     d = np.zeros((50, 3))
     d[:, axis] = -1.0
@@ -246,7 +244,6 @@ def test_axis_parallel_directions(axis, frame):
         roots = ray_patch_roots(P, o[r], d[r])
         assert covered(h, roots, ray=r) == []
     assert len(np.unique(h.ray)) > 20
-    del R
 
 
 def test_degenerate_patches():
@@ -286,10 +283,10 @@ def test_origin_inside_box(frame):
         roots = ray_patch_roots(P, o[r], d[r])
         assert len(roots) == 1
         assert covered(h, roots, ray=r) == []
-    # the reverse ray misses the bulge above it
+    # the reverse ray, from inside the box, goes away from the bulge above it
     hr = all_hits(P, o[:1], -d[:1], KernelConfig(frame=frame))
-    assert np.all(hr.t_out >= 0)
-    assert len(ray_patch_roots(P, o[0], -d[0])) == len(hr) == 0 or np.all(hr.t_in < 0.1)
+    assert len(ray_patch_roots(P, o[0], -d[0])) == 0
+    assert len(hr) == 0
 
 
 @pytest.mark.parametrize("scale", [1e-6, 1e-3, 1.0, 1e3, 1e6])
