@@ -32,6 +32,10 @@ from solidray.allhits import all_hits  # noqa: E402
 from solidray.kernel import KernelConfig  # noqa: E402
 from solidray.kernel._chip import (  # noqa: E402
     intersect_pair, quadrant_tests, split_grid, workspace)
+from solidray.kernel._lanes import search_pairs  # noqa: E402
+from solidray.kernel._simd import (  # noqa: E402
+    CODE_ROWS, LANES, LP_ACC, LP_BOX, LP_INV, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS, LS_ACTIVE,
+    LS_ROWS, advance, quadrant_tests as lane_tests, split_extents, take_quadrants)
 
 from _baseline import baseline_rays  # noqa: E402
 
@@ -264,16 +268,35 @@ def ratio(t, i, j):
     return float(np.median(t[:, i] / t[:, j]))
 
 
-def kernel_job(P, o, d, cfg):
+def kernel_job(P, o, d, cfg, lanes=True):
+    """Timed job and its counters: the eight-lane search (``search_pairs``, what all_hits
+    runs) or, with ``lanes=False``, the chip's one-subpatch-at-a-time ``intersect_pair``."""
     out = np.zeros((o.shape[0], 3), np.int64)
-    args = (P, o, d, cfg.frame == "world", cfg.bits, cfg.guard_bits, cfg.max_depth,
-            cfg.stage_length, cfg.stages, out)
+    world = cfg.frame == "world"
+    if lanes:
+        pr = np.arange(o.shape[0])
+        pp = np.zeros(o.shape[0], np.int64)
+        cps = np.ascontiguousarray(P[None])
+
+        def run():
+            _, _, c, _ = search_pairs(cps, pp, pr, o, d, world, cfg.bits, cfg.guard_bits,
+                                      cfg.max_depth, cfg.stage_length, cfg.stages, 0.0,
+                                      cfg.max_results)
+            out[:, 0] = c[:, 2]
+            out[:, 1] = c[:, 0]
+            out[:, 2] = c[:, 1]
+    else:
+        args = (P, o, d, world, cfg.bits, cfg.guard_bits, cfg.max_depth, cfg.stage_length,
+                cfg.stages, out)
+
+        def run():
+            kernel_rays(*args)
 
     def stats():
         return dict(hit=int((out[:, 0] > 0).sum()), n=o.shape[0], nodes=int(out[:, 1].sum()),
                     subs=int(out[:, 2].sum()), res=int(out[:, 0].sum()))
 
-    return (lambda: kernel_rays(*args)), stats
+    return run, stats
 
 
 def baseline_job(P, o, d, depth, exact):
@@ -366,6 +389,45 @@ def prof_push(gpool, stack_q, n):
     return acc
 
 
+@njit(**JIT)
+def prof_lanes(n):
+    """n steps of the eight-lane SIMD pieces on one realistic lane set (hot in L1)."""
+    rng_q = np.empty((48, LANES), np.int64)
+    for y in range(48):
+        for lane in range(LANES):
+            rng_q[y, lane] = ((y * 7919 + lane * 104729) % (1 << 24)) << 24
+    qv = rng_q.copy()
+    gv = np.zeros((147, LANES), np.int64)
+    kb = np.zeros((24, LANES), np.int64)
+    lp = np.zeros((LP_ROWS, LANES))
+    lp[LP_BOX:LP_BOX + 3] = -1e30
+    lp[LP_BOX + 3:LP_BOX + 6] = 1e30
+    lp[LP_INV + 2] = 1.0
+    lp[LP_OM] = 2.0 ** 47
+    lp[LP_OM + 1] = 2.0 ** 47
+    lp[LP_PADLO] = 3.0
+    lp[LP_PADHI] = 3.0 + 2.0 ** 24
+    lp[LP_ACC] = 2.0 ** 25
+    bv = np.zeros((24, LANES))
+    tv = np.zeros((8, LANES))
+    code = np.zeros((CODE_ROWS, LANES), np.int64)
+    ls = np.zeros((LS_ROWS, LANES), np.int64)
+    ls[LS_ACTIVE] = 1
+    sel = np.zeros(LANES, np.int64)
+    acc = 0
+    for k in range(n):
+        split_extents(qv, gv, kb)
+        lane_tests(kb, lp, 1e-15, bv, tv, code)
+        advance(code, ls, lp, sel, 100, 3.0, True)
+        take_quadrants(gv, sel, qv, bv, lp)
+        acc += code[0, k % LANES]
+        if k % 16 == 15:
+            qv[:] = rng_q
+            lp[LP_BOX:LP_BOX + 3] = -1e30
+            lp[LP_BOX + 3:LP_BOX + 6] = 1e30
+    return acc
+
+
 def profile_jobs(n=200_000):
     """Callables timing n calls of each piece on a pool of 256 realistic inputs."""
     rng = np.random.default_rng(5)
@@ -443,32 +505,41 @@ def main(argv=None):
 
     # 1. kernel vs paper vs baseline -------------------------------------------------------
     print("## Per intersection: kernel vs the paper's chip vs plain float64 numba\n")
-    print("All six runs round-robin, so 'baseline/ours' is the median over rounds of the "
-          "ratio of neighbouring runs.\n")
+    print("All eight runs round-robin, so 'baseline/ours' is the median over rounds of the "
+          "ratio of neighbouring runs.  'kernel' is the eight-lane search that all_hits runs; "
+          "'one at a time' is the chip's own scalar search (`intersect_pair`), which gives "
+          "the same results and counts bit for bit.\n")
     print("| L | D | code | µs/int | nodes/int | subdiv/int | results/int | ns/node | "
           "ns/subdiv | paper µs | paper/ours | baseline/ours |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     jobs = []
+    names = ("kernel (ray frame)", "kernel (world frame)", "one at a time (ray frame)",
+             "float64 baseline")
+    nj = len(names)
     for L, D in ((12, 9), (24, 21)):
         jobs.append(kernel_job(P, ot, dt_, KernelConfig(bits=L, max_depth=D)))
         jobs.append(kernel_job(P, ot, dt_, KernelConfig(bits=L, max_depth=D, frame="world")))
+        jobs.append(kernel_job(P, ot, dt_, KernelConfig(bits=L, max_depth=D), lanes=False))
         jobs.append(baseline_job(P, ot, dt_, D, ext))
     med, t = side_by_side([j[0] for j in jobs], rep)
     for x, (L, D) in enumerate(((12, 9), (24, 21))):
-        for y, name in enumerate(("kernel (ray frame)", "kernel (world frame)", "float64 baseline")):
-            i = 3 * x + y
+        for y, name in enumerate(names):
+            i = nj * x + y
             st = jobs[i][1]()
             us = med[i] / st["hit"] * 1e6
             paper = PAPER_US[(L, D)]
-            bo = jobs[3 * x + 2][1]()
+            bo = jobs[nj * x + nj - 1][1]()
             # per-intersection ratio: time ratio corrected for hit counts (equal here)
-            rb = ratio(t, 3 * x + 2, i) * st["hit"] / bo["hit"]
+            rb = ratio(t, nj * x + nj - 1, i) * st["hit"] / bo["hit"]
             print(f"| {L} | {D} | {name} | {us:.2f} | {st['nodes'] / st['hit']:.1f} | "
                   f"{st['subs'] / st['hit']:.1f} | {st['res'] / st['hit']:.2f} | "
                   f"{med[i] / st['nodes'] * 1e9:.0f} | {med[i] / st['subs'] * 1e9:.0f} | "
                   f"{paper:g} | {paper / us:.1f} | {rb:.2f} |")
             if st["hit"] != st["n"]:
                 print(f"|  |  | ({name}: {st['hit']} of {st['n']} pairs hit) | | | | | | | | | |")
+    for x, (L, D) in enumerate(((12, 9), (24, 21))):
+        print(f"\nL={L}, D={D}: eight lanes are {ratio(t, nj * x + 2, nj * x):.2f}x faster than "
+              f"one at a time (median of per-round ratios)")
     print("\nbaseline = bench/_baseline.py: world-axis box of the control points, slab test, "
           "explicit stack, de Casteljau in float64, depth D, no padding (it may lose hits). "
           "The paper's figures are its chip estimates (20 MHz serial NMOS, stages N = 2 and 3); "
@@ -528,9 +599,10 @@ def main(argv=None):
     # 4. profile ------------------------------------------------------------------------
     print("\n## Profile: the pieces of one subdivision, in isolation (L=24 datapath)\n")
     n, pjobs = profile_jobs()
-    kj = kernel_job(P, ot, dt_, cfg)
-    k1 = kernel_job(P, ot, dt_, KernelConfig(bits=24, max_depth=1))
+    kj = kernel_job(P, ot, dt_, cfg, lanes=False)
+    k1 = kernel_job(P, ot, dt_, KernelConfig(bits=24, max_depth=1), lanes=False)
     med, t = side_by_side([kj[0], k1[0]] + pjobs, rep)
+    print("The chip's one-subpatch-at-a-time search (`intersect_pair`):\n")
     st = kj[1]()
     st1 = k1[1]()
     per_sub = med[0] / st["subs"]
@@ -557,6 +629,28 @@ def main(argv=None):
     print(f"| **whole kernel, L=24 D=21** | | | **{per_sub * 1e9:.1f}** | 100% |")
     print(f"\nShares are medians of per-round ratios to the whole kernel; children pushed per "
           f"subdivision: {kids:.2f}; the isolated pieces run hot in L1 on a pool of 256 inputs.")
+
+    print("\nThe eight-lane search (`search_pairs`, what all_hits runs), per lane-step (one "
+          "subdivision):\n")
+    lj = kernel_job(P, ot, dt_, cfg)
+    l1 = kernel_job(P, ot, dt_, KernelConfig(bits=24, max_depth=1))
+    nl = 50_000
+    med, t = side_by_side([lj[0], l1[0], lambda: prof_lanes(nl)], rep)
+    st = lj[1]()
+    st1 = l1[1]()
+    per_sub = med[0] / st["subs"]
+    simd = med[2] / (nl * LANES)
+    fixed = med[1] / st1["n"] * st["hit"] / st["subs"]
+    print("| piece | ns per subdivision | share |")
+    print("|---|---:|---:|")
+    print(f"| SIMD: `split_extents` + `quadrant_tests` + `advance` + `take_quadrants`, "
+          f"8 lanes, hot loop | {simd * 1e9:.1f} | {simd / per_sub:.0%} |")
+    print(f"| per-pair fixed cost (a D=1 run: frame, prescale, root box, results) | "
+          f"{fixed * 1e9:.1f} | {fixed / per_sub:.0%} |")
+    rest = per_sub - simd - fixed
+    print(f"| rest (scalar lane work: results, normals, pushes, pops, branches) | "
+          f"{rest * 1e9:.1f} | {rest / per_sub:.0%} |")
+    print(f"| **whole eight-lane kernel, L=24 D=21** | **{per_sub * 1e9:.1f}** | 100% |")
     print(f"\ntotal benchmark wall time {time.perf_counter() - t_start:.0f} s")
 
 

@@ -2,8 +2,9 @@
 
 :func:`all_hits` is the host of the chip: it culls patches per ray with a bounding volume
 hierarchy of the patches' control-point boxes, prescales each surviving ray/patch pair
-into the chip's frame, runs the chip's search (:mod:`solidray.kernel._chip`), and returns
-every result subpatch as flat parallel arrays sorted by (ray, t_in).
+into the chip's frame, runs the chip's search (eight pairs side by side in all mode,
+:mod:`solidray.kernel._lanes`; one at a time in nearest mode, :mod:`solidray.kernel._chip`),
+and returns every result subpatch as flat parallel arrays sorted by (ray, t_in).
 
 The work is split into chunks of rays; each chunk is one compiled, GIL-free call, and the
 chunks run on a thread pool.  Chunks are concatenated in ray order, so the output is the
@@ -19,7 +20,8 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import JIT, intersect_pair, slab, workspace
+from .kernel._chip import JIT, grown, intersect_pair, slab, workspace
+from .kernel._lanes import search_pairs
 from .patchset import PatchSet
 
 __all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "check_patches"]
@@ -264,33 +266,27 @@ def build_bvh(patches) -> Bvh:
 
 
 @njit(**JIT)
-def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1,
-                world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
-                max_results):
-    nr = r1 - r0
-    cnt = np.zeros((nr, 4), np.int64)
-    cap = max(16, 8 * nr)
-    out_i = np.empty((cap, 5), np.int64)
-    out_f = np.empty((cap, 5))
-    n_out = 0
-    pairs = 0
-    ws = workspace(max_depth)
-    r_cap = min(64, max_results)
-    res_i = np.empty((r_cap, 3), np.int64)
-    res_f = np.empty((r_cap, 5))
+def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
+    """Ray/patch pairs whose control-point boxes the rays of ``r0 .. r1`` meet.
+
+    Returns ``(pair_ray, pair_patch)``, in ray order and, per ray, in BVH leaf order.
+    """
+    cap = max(16, 4 * (r1 - r0))
+    pair_ray = np.empty(cap, np.int64)
+    pair_patch = np.empty(cap, np.int64)
+    n = 0
     u = 2.0 ** -53
     widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
     node_stack = np.empty(128, np.int64)
     bx = np.empty((2, 3))
     inv = np.empty(3)
-    n_nodes = blo.shape[0]
+    if blo.shape[0] == 0:
+        return pair_ray[:0], pair_patch[:0]
     for r in range(r0, r1):
         o = origins[r]
         d = dirs[r]
         for c in range(3):
             inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
-        if n_nodes == 0:
-            continue
         ns = 1
         node_stack[0] = 0
         while ns > 0:
@@ -327,44 +323,195 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0
                 ti, to = slab(bx, o, d, inv, widen)
                 if ti > to:
                     continue
-                pairs += 1
-                # The chip: prescale this pair and search it; with more room, or at last
-                # with less depth, while its results overflow
-                depth = max_depth
-                while True:
-                    nres, nodes, subs = intersect_pair(
-                        cps[p], o, d, world_frame, bits, guard, depth, min(stage_length, depth),
-                        stages, accuracy, nearest, ws, res_i, res_f)
-                    cnt[r - r0, 0] += nodes
-                    cnt[r - r0, 1] += subs
-                    if nres <= r_cap:
-                        break
-                    if r_cap < max_results:
-                        r_cap = min(2 * r_cap, max_results)
-                        res_i = np.empty((r_cap, 3), np.int64)
-                        res_f = np.empty((r_cap, 5))
-                    else:
-                        depth = max(1, depth - 4)
-                        cnt[r - r0, 3] += 1
-                cnt[r - r0, 2] += nres
-                if n_out + nres > cap:
-                    cap = 2 * (n_out + nres)
-                    gi = np.empty((cap, 5), np.int64)
-                    gf = np.empty((cap, 5))
-                    gi[:n_out] = out_i[:n_out]
-                    gf[:n_out] = out_f[:n_out]
-                    out_i = gi
-                    out_f = gf
-                for y in range(nres):
-                    out_i[n_out, 0] = r
-                    out_i[n_out, 1] = p
-                    out_i[n_out, 2] = res_i[y, 0]
-                    out_i[n_out, 3] = res_i[y, 1]
-                    out_i[n_out, 4] = res_i[y, 2]
-                    for c in range(5):
-                        out_f[n_out, c] = res_f[y, c]
-                    n_out += 1
-    return out_i[:n_out], out_f[:n_out], cnt, pairs
+                if n == cap:
+                    cap *= 2
+                    g1 = np.empty(cap, np.int64)
+                    g2 = np.empty(cap, np.int64)
+                    g1[:n] = pair_ray[:n]
+                    g2[:n] = pair_patch[:n]
+                    pair_ray = g1
+                    pair_patch = g2
+                pair_ray[n] = r
+                pair_patch[n] = p
+                n += 1
+    return pair_ray[:n], pair_patch[:n]
+
+
+@njit(**JIT)
+def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, bits, guard,
+                   max_depth, stage_length, stages, accuracy, nearest, max_results):
+    """The chip's own search (:func:`_chip.intersect_pair`) for the pairs ``todo``.
+
+    A pair whose results overflow the room is searched again with more room, up to
+    ``max_results``, then 4 levels shallower each time (counted in column 3 of ``counts``).
+    Returns rows as :func:`solidray.kernel._lanes.search_pairs` (pair, iu, iv, depth) and
+    (t_in, t_out, normal), and per-pair counts (nodes, subdivisions, results, reductions).
+    """
+    n_pairs = pair_ray.shape[0]
+    counts = np.zeros((n_pairs, 4), np.int64)
+    cap = max(16, 2 * todo.shape[0])
+    out_i = np.empty((cap, 4), np.int64)
+    out_f = np.empty((cap, 5))
+    n_out = 0
+    ws = workspace(max_depth)
+    r_cap = min(64, max_results)
+    res_i = np.empty((r_cap, 3), np.int64)
+    res_f = np.empty((r_cap, 5))
+    for x in todo:
+        r = pair_ray[x]
+        depth = max_depth
+        while True:
+            nres, nodes, subs = intersect_pair(
+                cps[pair_patch[x]], origins[r], dirs[r], world_frame, bits, guard, depth,
+                min(stage_length, depth), stages, accuracy, nearest, ws, res_i, res_f)
+            counts[x, 0] += nodes
+            counts[x, 1] += subs
+            if nres <= r_cap:
+                break
+            if r_cap < max_results:
+                r_cap = min(2 * r_cap, max_results)
+                res_i = np.empty((r_cap, 3), np.int64)
+                res_f = np.empty((r_cap, 5))
+            else:
+                depth = max(1, depth - 4)
+                counts[x, 3] += 1
+        counts[x, 2] = nres
+        if n_out + nres > cap:
+            cap = 2 * (n_out + nres)
+            out_i = grown(out_i, n_out, cap)
+            out_f = grown(out_f, n_out, cap)
+        for y in range(nres):
+            out_i[n_out, 0] = x
+            out_i[n_out, 1] = res_i[y, 0]
+            out_i[n_out, 2] = res_i[y, 1]
+            out_i[n_out, 3] = res_i[y, 2]
+            for c in range(5):
+                out_f[n_out, c] = res_f[y, c]
+            n_out += 1
+    return out_i[:n_out], out_f[:n_out], counts
+
+
+@njit(**JIT)
+def _before(ki, kf, a, b):
+    """Result a sorts before result b: by (t_in, patch, u0, v0, depth)."""
+    if kf[a, 0] != kf[b, 0]:
+        return kf[a, 0] < kf[b, 0]
+    if ki[a] != ki[b]:
+        return ki[a] < ki[b]
+    if kf[a, 1] != kf[b, 1]:
+        return kf[a, 1] < kf[b, 1]
+    if kf[a, 2] != kf[b, 2]:
+        return kf[a, 2] < kf[b, 2]
+    return kf[a, 3] < kf[b, 3]
+
+
+@njit(**JIT)
+def _merge_sort(idx, tmp, ki, kf, lo, hi):
+    """Stable sort of ``idx[lo:hi]`` by :func:`_before` (insertion sort on short runs)."""
+    if hi - lo <= 16:
+        for x in range(lo + 1, hi):
+            v = idx[x]
+            y = x
+            while y > lo and _before(ki, kf, v, idx[y - 1]):
+                idx[y] = idx[y - 1]
+                y -= 1
+            idx[y] = v
+        return
+    mid = (lo + hi) // 2
+    _merge_sort(idx, tmp, ki, kf, lo, mid)
+    _merge_sort(idx, tmp, ki, kf, mid, hi)
+    a = lo
+    b = mid
+    for x in range(lo, hi):
+        if b >= hi or (a < mid and not _before(ki, kf, idx[b], idx[a])):
+            tmp[x] = idx[a]
+            a += 1
+        else:
+            tmp[x] = idx[b]
+            b += 1
+    for x in range(lo, hi):
+        idx[x] = tmp[x]
+
+
+@njit(**JIT)
+def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1,
+                world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
+                max_results):
+    """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
+
+    Culls pairs (:func:`_cull`), runs the chip on them (eight lanes at a time in all mode,
+    :func:`solidray.kernel._lanes.search_pairs`; pairs that overflow there, and nearest
+    mode, by :func:`_search_scalar`), and sorts.  Returns rows (ray, patch, iu, iv, depth)
+    and (t_in, t_out, normal), per-ray counts (nodes, subdivisions, results, reductions)
+    and the number of pairs.
+    """
+    pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs,
+                                 r0, r1)
+    n_pairs = pair_ray.shape[0]
+    counts = np.zeros((n_pairs, 4), np.int64)
+    if nearest:
+        ri, rf, counts = _search_scalar(cps, pair_ray, pair_patch, np.arange(n_pairs), origins,
+                                        dirs, world_frame, bits, guard, max_depth,
+                                        stage_length, stages, accuracy, nearest, max_results)
+    else:
+        ri, rf, c3, overflow = search_pairs(cps, pair_patch, pair_ray, origins, dirs,
+                                            world_frame, bits, guard, max_depth, stage_length,
+                                            stages, accuracy, max_results)
+        counts[:, :3] = c3
+        todo = np.nonzero(overflow)[0]
+        if todo.shape[0] > 0:
+            si, sf, sc = _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs,
+                                        world_frame, bits, guard, max_depth, stage_length,
+                                        stages, accuracy, nearest, max_results)
+            for x in todo:
+                counts[x] = sc[x]
+            ri = np.concatenate((ri, si))
+            rf = np.concatenate((rf, sf))
+    # Per-ray counters
+    nr = r1 - r0
+    cnt = np.zeros((nr, 4), np.int64)
+    for x in range(n_pairs):
+        for c in range(4):
+            cnt[pair_ray[x] - r0, c] += counts[x, c]
+    # Sort: bucket by ray (stable), then by (t_in, patch, u0, v0, depth) within each ray
+    n = ri.shape[0]
+    ki = np.empty(n, np.int64)
+    kf = np.empty((n, 4))
+    start = np.zeros(nr + 1, np.int64)
+    for y in range(n):
+        x = ri[y, 0]
+        size = np.ldexp(1.0, -ri[y, 3])
+        ki[y] = pair_patch[x]
+        kf[y, 0] = rf[y, 0]
+        kf[y, 1] = ri[y, 1] * size
+        kf[y, 2] = ri[y, 2] * size
+        kf[y, 3] = ri[y, 3]
+        start[pair_ray[x] - r0 + 1] += 1
+    for r in range(nr):
+        start[r + 1] += start[r]
+    fill = start[:nr].copy()
+    idx = np.empty(n, np.int64)
+    for y in range(n):
+        r = pair_ray[ri[y, 0]] - r0
+        idx[fill[r]] = y
+        fill[r] += 1
+    tmp = np.empty(n, np.int64)
+    for r in range(nr):
+        if start[r + 1] - start[r] > 1:
+            _merge_sort(idx, tmp, ki, kf, start[r], start[r + 1])
+    out_i = np.empty((n, 5), np.int64)
+    out_f = np.empty((n, 5))
+    for z in range(n):
+        y = idx[z]
+        x = ri[y, 0]
+        out_i[z, 0] = pair_ray[x]
+        out_i[z, 1] = pair_patch[x]
+        out_i[z, 2] = ri[y, 1]
+        out_i[z, 3] = ri[y, 2]
+        out_i[z, 4] = ri[y, 3]
+        for c in range(5):
+            out_f[z, c] = rf[y, c]
+    return out_i, out_f, cnt, n_pairs
 
 
 def _n_threads(threads):
@@ -398,8 +545,8 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     Returns
     -------
     Hits
-        Flat arrays sorted by (ray, t_in, patch, u0, v0).  In nearest mode each ray/patch
-        pair contributes at most its nearest result.
+        Flat arrays sorted by (ray, t_in, patch, u0, v0, depth).  In nearest mode each
+        ray/patch pair contributes at most its nearest result.
     """
     cfg = KernelConfig() if config is None else config
     if not isinstance(cfg, KernelConfig):
@@ -431,6 +578,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
 
 
 def _gather(parts, nr) -> Hits:
+    # Chunks are sorted within and follow each other in ray order: concatenate
     if parts:
         oi = np.concatenate([p[0] for p in parts])
         of = np.concatenate([p[1] for p in parts])
@@ -441,16 +589,9 @@ def _gather(parts, nr) -> Hits:
         of = np.zeros((0, 5))
         cnt = np.zeros((0, 4), np.int64)
         pairs = 0
-    depth = oi[:, 4]
-    size = np.ldexp(1.0, -depth)
+    size = np.ldexp(1.0, -oi[:, 4])
     u0 = oi[:, 2] * size
     v0 = oi[:, 3] * size
-    key = np.lexsort((v0, u0, oi[:, 1], of[:, 0], oi[:, 0]))
-    oi = oi[key]
-    of = of[key]
-    size = size[key]
-    u0 = u0[key]
-    v0 = v0[key]
     return Hits(ray=oi[:, 0].copy(), patch=oi[:, 1].copy(), u0=u0, u1=u0 + size, v0=v0,
                 v1=v0 + size, t_in=of[:, 0].copy(), t_out=of[:, 1].copy(), depth=oi[:, 4].copy(),
                 normal=np.ascontiguousarray(of[:, 2:5]), nodes=cnt[:, 0].copy(),

@@ -391,3 +391,104 @@ def test_direction_length_does_not_matter():
     c = all_hits(P, o, [[1e200, 0.0, -1e201]])
     np.testing.assert_array_equal(a.t_in, b.t_in)
     np.testing.assert_array_equal(a.t_in, c.t_in)
+
+
+# ---------------------------------------------------------------------------------------
+# The eight-lane search against the chip's own one-subpatch-at-a-time search
+
+
+def test_simd_split_matches_split_grid():
+    from numba import njit
+
+    from solidray.kernel._simd import LANES, split_extents
+
+    split = njit(lambda qv, gv, kb: split_extents(qv, gv, kb))
+    rng = np.random.default_rng(23)
+    for top in (2 ** 48 - 1, 2 ** 30, 7):
+        q = rng.integers(0, top, size=(LANES, 3, 4, 4), dtype=np.int64)
+        qv = np.ascontiguousarray(q.reshape(LANES, 48).T)
+        gv = np.zeros((147, LANES), np.int64)
+        kb = np.zeros((24, LANES), np.int64)
+        split(qv, gv, kb)
+        g = np.empty((3, 7, 7), np.int64)
+        h = np.empty((7, 4), np.int64)
+        for lane in range(LANES):
+            split_grid(q[lane], g, h)
+            np.testing.assert_array_equal(gv[:, lane], g.ravel())
+            for k in range(4):
+                a, b = divmod(k, 2)
+                quad = g[:, 3 * a:3 * a + 4, 3 * b:3 * b + 4].reshape(3, 16)
+                np.testing.assert_array_equal(kb[6 * k:6 * k + 6:2, lane], quad.min(axis=1))
+                np.testing.assert_array_equal(kb[6 * k + 1:6 * k + 6:2, lane], quad.max(axis=1))
+
+
+def _one_at_a_time(P, o, d, cfg):
+    """Reference: the chip's scalar search (_chip.intersect_pair) for every culled pair."""
+    from solidray.allhits import _cull, build_bvh, check_patches, check_rays
+    from solidray.kernel._chip import intersect_pair, workspace
+
+    cp = check_patches(P)
+    o, d = check_rays(o, d)
+    t = build_bvh(cp)
+    pr, pp = _cull(cp, t.lo, t.hi, t.child, t.start, t.count, t.order, o, d, 0, o.shape[0])
+    ws = workspace(cfg.max_depth)
+    acc = 0.0 if cfg.accuracy is None else cfg.accuracy
+    rows, counts = [], np.zeros((o.shape[0], 4), np.int64)
+    for r, p in zip(pr, pp):
+        depth = cfg.max_depth
+        while True:
+            res_i = np.empty((cfg.max_results, 3), np.int64)
+            res_f = np.empty((cfg.max_results, 5))
+            n, nodes, subs = intersect_pair(cp[p], o[r], d[r], cfg.frame == "world", cfg.bits,
+                                            cfg.guard_bits, depth, min(cfg.stage_length, depth),
+                                            cfg.stages, acc, False, ws, res_i, res_f)
+            counts[r, :2] += (nodes, subs)
+            if n <= cfg.max_results:
+                break
+            depth = max(1, depth - 4)
+            counts[r, 3] += 1
+        counts[r, 2] += n
+        for y in range(n):
+            size = 2.0 ** -res_i[y, 2]
+            rows.append((r, res_f[y, 0], p, res_i[y, 0] * size, res_i[y, 1] * size,
+                         res_i[y, 2], res_f[y, 1], *res_f[y, 2:5]))
+    rows.sort(key=lambda x: x[:6])
+    return np.array(rows).reshape(-1, 10), counts, len(pr)
+
+
+@pytest.mark.parametrize("cfg", CONFIGS + [KernelConfig(accuracy=1e-3),
+                                           KernelConfig(bits=16, max_depth=30)],
+                         ids=IDS + ["L24-accuracy", "L16-D30"])
+def test_lane_search_is_the_chips_search_bit_for_bit(cfg):
+    # Random patches, rays from outside and from inside the boxes, axis-parallel rays
+    rng = np.random.default_rng(29)
+    P = np.concatenate([np.stack([bulged_patch(rng, bulge=0.7) for _ in range(3)]),
+                        rng.normal(size=(3, 4, 4, 3))])
+    o = np.concatenate([rng.normal(size=(60, 3)) * 3, rng.uniform(0, 1, size=(20, 3))])
+    d = rng.normal(size=(80, 3))
+    d[::7] = [0.0, 0.0, -1.0]
+    d[3::11] = [1.0, 0.0, 0.0]
+    h = all_hits(P, o, d, cfg)
+    ref, counts, pairs = _one_at_a_time(P, o, d, cfg)
+    assert len(h) == ref.shape[0] > 100
+    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
+    np.testing.assert_array_equal(got, ref)
+    for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
+        np.testing.assert_array_equal(getattr(h, f), counts[:, c])
+    assert h.pairs == pairs
+
+
+def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
+    # A ray in a planar patch meets ~2**D subpatches: past max_results the pair is searched
+    # again shallower, exactly as the scalar search does it
+    P = flat_patch([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    o = [[-0.5, 0.3, 0.0], [0.3, 0.3, 1.0]]
+    d = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
+    cfg = KernelConfig(max_depth=12, max_results=64)
+    h = all_hits(P, o, d, cfg)
+    ref, counts, _ = _one_at_a_time(P, o, d, cfg)
+    assert h.reduced[0] > 0 and h.reduced[1] == 0
+    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(h.nodes, counts[:, 0])
+    np.testing.assert_array_equal(h.reduced, counts[:, 3])

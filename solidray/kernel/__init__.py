@@ -41,10 +41,22 @@ lost**: the subpatch containing its (u, v) is hit at every level, so some result
 its (u, v) in its parameter box and its t in [t_in, t_out].  At L = 24 the padding is
 ``2**-24 (1 + 2**-24 (3 D + ...))`` of the patch box, i.e. the quantization step itself.
 
+Eight lanes
+-----------
+The chip tests one subpatch at a time (:func:`_chip.search`, kept as the reference and used
+in nearest mode).  In all mode the host runs eight ray/patch pairs side by side, one per
+lane of a 512-bit vector (:func:`_lanes.search_pairs`): every step splits the eight current
+subpatches and tests their quadrants with vector instructions emitted directly
+(:mod:`_simd`, numba intrinsics: numba would not vectorize this itself), and each lane then
+goes on depth-first with its own stack.  The integer and floating-point operations are the
+chip's, lane for lane and in the same order, so a pair gives the same results, bit for bit,
+and the same node and subdivision counts (tested against ``_chip.intersect_pair``).
+
 Entry points
 ------------
-``KernelConfig`` (configuration) and the compiled pieces in ``_chip``; the host code that
-casts many rays against many patches is :func:`solidray.allhits.all_hits`.
+``KernelConfig`` (configuration) and the compiled pieces in ``_chip``, ``_simd`` and
+``_lanes``; the host code that casts many rays against many patches is
+:func:`solidray.allhits.all_hits`.
 """
 from .config import DATAPATH_BITS, FRAMES, MODES, KernelConfig
 

@@ -26,41 +26,48 @@ JIT = dict(cache=True, nogil=True)
 
 
 @njit(**JIT)
-def ray_frame(d, frame):
-    """Right-handed orthonormal frame whose third row is the unit direction.
+def ray_frame(dirs, r, frame):
+    """Right-handed orthonormal frame whose third row is a unit direction.
 
     Parameters
     ----------
-    d : (3,) float
-        Unit direction.
+    dirs : (R, 3) float
+        Unit directions; ``dirs[r]`` is used.
     frame : (3, 3) float
         Output, rows e1, e2, e3 with e1 x e2 = e3 = d.
     """
+    d0 = dirs[r, 0]
+    d1 = dirs[r, 1]
+    d2 = dirs[r, 2]
     # Compute a helper axis far from d (Duff et al. 2017, branchless ONB).
-    sign = 1.0 if d[2] >= 0.0 else -1.0
-    a = -1.0 / (sign + d[2])
-    b = d[0] * d[1] * a
-    frame[0, 0] = 1.0 + sign * d[0] * d[0] * a
+    sign = 1.0 if d2 >= 0.0 else -1.0
+    a = -1.0 / (sign + d2)
+    b = d0 * d1 * a
+    frame[0, 0] = 1.0 + sign * d0 * d0 * a
     frame[0, 1] = sign * b
-    frame[0, 2] = -sign * d[0]
+    frame[0, 2] = -sign * d0
     frame[1, 0] = b
-    frame[1, 1] = sign + d[1] * d[1] * a
-    frame[1, 2] = -d[1]
-    frame[2, 0] = d[0]
-    frame[2, 1] = d[1]
-    frame[2, 2] = d[2]
+    frame[1, 1] = sign + d1 * d1 * a
+    frame[1, 2] = -d1
+    frame[2, 0] = d0
+    frame[2, 1] = d1
+    frame[2, 2] = d2
 
 
 @njit(**JIT)
-def prescale(cp, origin, frame, bits, guard, q, p, m, mx):
+def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
+
+    Arrays are passed whole with an index rather than as rows: a row view costs a pair of
+    reference-count updates, which in the hot loops costs more than the arithmetic.
 
     Parameters
     ----------
-    cp : (4, 4, 3) float
-        World control points ``[i_u, j_v, xyz]``.
-    origin : (3,) float
-        World ray origin; it becomes the frame's origin before the box corner shift.
+    cps : (P, 4, 4, 3) float
+        World control points ``[patch, i_u, j_v, xyz]``; patch ``k`` is prescaled.
+    origins : (R, 3) float
+        World ray origins; ``origins[r]`` becomes the frame's origin before the box
+        corner shift.
     frame : (3, 3) float
         Rows are the chip's axes in world coordinates (identity for the world frame).
     bits, guard : int
@@ -68,8 +75,10 @@ def prescale(cp, origin, frame, bits, guard, q, p, m, mx):
     q : (3, 4, 4) int64
         Output: ``floor((p - m) s 2**L) * 2**G`` with p the control points in the frame,
         m their minimum corner, s the power of two putting the largest extent in [1/2, 1).
-    p : (4, 4, 3) float, m, mx : (3,) float
-        Scratch; ``m`` holds the minimum corner on return.
+    p : (4, 4, 3) float
+        Output: the control points in the frame (float64, before the shift).
+    m : (3,) float
+        Output: the minimum corner.
 
     Returns
     -------
@@ -78,28 +87,49 @@ def prescale(cp, origin, frame, bits, guard, q, p, m, mx):
     pre : float
         Bound, in grid units, on the floating-point error of the frame change.
     """
-    m[:] = np.inf
-    mx[:] = -np.inf
+    # (Running minima and maxima in locals: the arrays may alias, which would keep LLVM
+    # from holding them in registers.)
+    m0 = m1 = m2 = np.inf
+    x0 = x1 = x2 = -np.inf
     far = 0.0
+    o0 = origins[r, 0]
+    o1 = origins[r, 1]
+    o2 = origins[r, 2]
+    f00, f01, f02 = frame[0, 0], frame[0, 1], frame[0, 2]
+    f10, f11, f12 = frame[1, 0], frame[1, 1], frame[1, 2]
+    f20, f21, f22 = frame[2, 0], frame[2, 1], frame[2, 2]
     # Change of frame, in float64
     for i in range(4):
         for j in range(4):
-            r0 = cp[i, j, 0] - origin[0]
-            r1 = cp[i, j, 1] - origin[1]
-            r2 = cp[i, j, 2] - origin[2]
+            r0 = cps[k, i, j, 0] - o0
+            r1 = cps[k, i, j, 1] - o1
+            r2 = cps[k, i, j, 2] - o2
             n1 = abs(r0) + abs(r1) + abs(r2)
             if n1 > far:
                 far = n1
-            for c in range(3):
-                v = frame[c, 0] * r0 + frame[c, 1] * r1 + frame[c, 2] * r2
-                p[i, j, c] = v
-                if v < m[c]:
-                    m[c] = v
-                if v > mx[c]:
-                    mx[c] = v
+            v0 = f00 * r0 + f01 * r1 + f02 * r2
+            v1 = f10 * r0 + f11 * r1 + f12 * r2
+            v2 = f20 * r0 + f21 * r1 + f22 * r2
+            p[i, j, 0] = v0
+            p[i, j, 1] = v1
+            p[i, j, 2] = v2
+            if v0 < m0:
+                m0 = v0
+            if v0 > x0:
+                x0 = v0
+            if v1 < m1:
+                m1 = v1
+            if v1 > x1:
+                x1 = v1
+            if v2 < m2:
+                m2 = v2
+            if v2 > x2:
+                x2 = v2
+    m[0] = m0
+    m[1] = m1
+    m[2] = m2
     ext = 0.0
-    for c in range(3):
-        e = mx[c] - m[c]
+    for e in (x0 - m0, x1 - m1, x2 - m2):
         if e > ext:
             ext = e
     # Choose the power-of-two scale: largest extent into [1/2, 1)
@@ -111,9 +141,9 @@ def prescale(cp, origin, frame, bits, guard, q, p, m, mx):
     # Quantize: floor, so the chip's value never exceeds the true one
     for i in range(4):
         for j in range(4):
-            for c in range(3):
-                v = np.floor((p[i, j, c] - m[c]) * scale_l)
-                q[c, i, j] = np.int64(v) * one_g
+            q[0, i, j] = np.int64(np.floor((p[i, j, 0] - m0) * scale_l)) * one_g
+            q[1, i, j] = np.int64(np.floor((p[i, j, 1] - m1) * scale_l)) * one_g
+            q[2, i, j] = np.int64(np.floor((p[i, j, 2] - m2) * scale_l)) * one_g
     unit = math.ldexp(scale_l, guard)
     # Error of the frame change: r = cp - o (1 rounding), 3 products and 2 sums (gamma_3
     # on |f||r|), the shift by m (1 rounding) and the frame's own non-orthogonality,
@@ -433,32 +463,13 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
     best_in = np.inf
     best_out = np.inf
 
-    # Root box and the ray's entry point on it
-    for c in range(3):
-        lo = q[c, 0, 0]
-        hi = lo
-        for i in range(4):
-            for j in range(4):
-                v = q[c, i, j]
-                lo = min(lo, v)
-                hi = max(hi, v)
-        root[0, c] = float(lo) - pad_lo
-        root[1, c] = float(hi) + pad_hi[0]
-    t_in, t_out = slab(root, o, d, inv, widen)
+    # Root box and the ray's entry point on it; the origin moves there
+    t_in, t_out, move_pad = root_entry(q, o, d, inv, pad_lo, pad_hi[0], widen, root, om)
     if t_in > t_out:
         return 0, nodes, subdivisions
-    # Move the origin to the entry point; its rounding is padded into every box below
-    move_err = 0.0
-    for c in range(3):
-        om[c] = o[c] + t_in * d[c]
-        if d[c] != 0.0:
-            move_err = max(move_err, 2.0 * u * (abs(o[c]) + abs(t_in * d[c])))
     t_entry = t_in
-    move_pad = np.ceil(move_err)
     if move_pad > 0.0:
-        for c in range(3):
-            root[0, c] -= move_pad
-            root[1, c] += move_pad
+        # Its rounding is padded into every box below
         pad_lo += move_pad
         for dd in range(max_depth + 1):
             pad_hi[dd] += move_pad
@@ -576,6 +587,120 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
 
 
 @njit(**JIT)
+def grown(rows, n, cap):
+    """A copy of ``rows`` ((N, k) array) with room for ``cap`` rows; its first n kept."""
+    out = np.empty((cap, rows.shape[1]), rows.dtype)
+    out[:n] = rows[:n]
+    return out
+
+
+@njit(**JIT)
+def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
+    """The root's padded box, the ray's slab test against it, and the origin moved there.
+
+    Parameters
+    ----------
+    q : (3, 4, 4) int64
+        Prescaled control points.
+    o, d, inv : (3,) float
+        Ray origin (grid units), direction and ``1/d`` (0 where d is 0), chip frame.
+    pad_lo, pad_hi0 : float
+        The rounding model's downward and depth-0 upward padding (grid units).
+    widen : float
+        As :func:`slab`.
+    root : (2, 3) float
+        Output: the padded root box, grown by the origin move's own rounding on a hit.
+    om : (3,) float
+        Output on a hit: the origin moved to the entry point ``o + t_in d``.
+
+    Returns
+    -------
+    t_in, t_out : float
+        The slab interval (t_in > t_out: a miss, and the outputs are incomplete).
+    move_pad : float
+        Bound on the move's rounding, ``2 u (|o| + t |d|)`` per coordinate rounded up (0 in
+        the ray frame, where the move is exact).
+    """
+    u = 2.0 ** -53
+    for c in range(3):
+        lo = q[c, 0, 0]
+        hi = lo
+        for i in range(4):
+            for j in range(4):
+                v = q[c, i, j]
+                lo = min(lo, v)
+                hi = max(hi, v)
+        root[0, c] = float(lo) - pad_lo
+        root[1, c] = float(hi) + pad_hi0
+    t_in, t_out = slab(root, o, d, inv, widen)
+    if t_in > t_out:
+        return t_in, t_out, 0.0
+    move_err = 0.0
+    for c in range(3):
+        om[c] = o[c] + t_in * d[c]
+        if d[c] != 0.0:
+            move_err = max(move_err, 2.0 * u * (abs(o[c]) + abs(t_in * d[c])))
+    move_pad = np.ceil(move_err)
+    if move_pad > 0.0:
+        for c in range(3):
+            root[0, c] -= move_pad
+            root[1, c] += move_pad
+    return t_in, t_out, move_pad
+
+
+@njit(**JIT)
+def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p, m, o, d,
+             frame):
+    """Choose the chip's frame for one pair, prescale the patch and put the ray in it.
+
+    Parameters
+    ----------
+    cps : (P, 4, 4, 3) float
+        Patch ``k`` is prescaled.
+    origins, dirs : (R, 3) float
+        World rays, unit directions; ray ``r`` is used.
+    world_frame : bool
+        Prescale in world axes (True) or in the ray's own frame (False).
+    accuracy : float
+        World-unit accuracy requirement, 0 for none.
+    q, p, m : as :func:`prescale`
+    o, d : (3,) float
+        Output: the ray origin and unit direction in the chip frame (origin in grid units).
+    frame : (3, 3) float
+        Output: the chip's axes in world coordinates.
+
+    Returns
+    -------
+    unit, pre : float
+        As :func:`prescale`.
+    acc_grid : float
+        The result size in grid units: the accuracy, but at least two L-bit steps.
+    """
+    if world_frame:
+        for a in range(3):
+            for b in range(3):
+                frame[a, b] = 1.0 if a == b else 0.0
+    else:
+        ray_frame(dirs, r, frame)
+    unit, pre = prescale(cps, k, origins, r, frame, bits, guard, q, p, m)
+    w0 = dirs[r, 0]
+    w1 = dirs[r, 1]
+    w2 = dirs[r, 2]
+    for c in range(3):
+        # The ray's origin in grid units: exact, a power-of-two multiple of -m
+        o[c] = -m[c] * unit
+        d[c] = frame[c, 0] * w0 + frame[c, 1] * w1 + frame[c, 2] * w2
+    if not world_frame:
+        d[0] = 0.0
+        d[1] = 0.0
+        d[2] = 1.0
+    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
+    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
+    resolution = 2.0 * float(np.int64(1) << guard)
+    return unit, pre, max(accuracy * unit, resolution)
+
+
+@njit(**JIT)
 def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, stage_length,
                    stages, accuracy, nearest, ws, res_i, res_f):
     """Host side of one ray/patch pair: choose the frame, prescale, run the search.
@@ -598,30 +723,10 @@ def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, s
         As :func:`search`.
     """
     q = ws[5]
-    p = ws[6]
     fs = ws[9]
     frame = ws[13]
-    if world_frame:
-        for a in range(3):
-            for b in range(3):
-                frame[a, b] = 1.0 if a == b else 0.0
-    else:
-        ray_frame(direction, frame)
-    unit, pre = prescale(cp, origin, frame, bits, guard, q, p, fs[8], fs[9])
-    m = fs[8]
-    o = fs[10]
-    d = fs[11]
-    for c in range(3):
-        # The ray's origin in grid units: exact, a power-of-two multiple of -m
-        o[c] = -m[c] * unit
-        d[c] = frame[c, 0] * direction[0] + frame[c, 1] * direction[1] + frame[c, 2] * direction[2]
-    if not world_frame:
-        d[0] = 0.0
-        d[1] = 0.0
-        d[2] = 1.0
-    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
-    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
-    resolution = 2.0 * float(np.int64(1) << guard)
-    acc_grid = max(accuracy * unit, resolution)
-    return search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
-                  nearest, frame, ws, res_i, res_f)
+    unit, pre, acc_grid = chip_ray(cp.reshape((1, 4, 4, 3)), 0, origin.reshape((1, 3)),
+                                   direction.reshape((1, 3)), 0, world_frame, bits, guard,
+                                   accuracy, q, ws[6], fs[8], fs[10], fs[11], frame)
+    return search(q, fs[10], fs[11], unit, pre, max_depth, guard, stage_length, stages,
+                  acc_grid, nearest, frame, ws, res_i, res_f)

@@ -1,0 +1,372 @@
+"""All-intersections search of many ray/patch pairs, eight subpatches at a time.
+
+The chip's depth-first search (:func:`solidray.kernel._chip.search`) runs one subpatch at a
+time.  Here eight independent searches run side by side, one per SIMD lane: every step
+splits the eight current subpatches at once (:func:`_simd.split_extents`), then each lane
+tests its four quadrants exactly as :func:`_chip.quadrant_tests` does, reports results,
+continues with its first surviving quadrant (:func:`_simd.take_quadrants`), pushes the
+others on its own stack, pops when it has none, and takes the next pair when its stack is
+empty.  The arithmetic is the chip's, lane for lane; only the order in which subpatches are
+visited differs, so a pair gives the same set of results, and the same node and
+subdivision counts, as :func:`_chip.intersect_pair` in all mode.
+
+A pair whose results would exceed ``max_results`` is abandoned here and flagged, so that
+the host searches it again with :func:`_chip.intersect_pair`, which knows how to cut its
+depth; nothing of it is reported from here.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._chip import JIT, chip_ray, grown, pad_table, root_entry
+from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
+                    LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
+                    LS_ACTIVE, LS_DEPTH, LS_IU, LS_IV, LS_ROWS, LS_SUBS, advance,
+                    lowest_lane, quadrant_tests, split_extents, take_quadrants)
+
+# Per-pair parameters, columns of the (n_pairs, _NP) float table
+_OM = 0        # 0..2: ray origin moved to its entry point, grid units
+_INV = 3       # 3..5: 1 / direction (0 where the component is 0)
+_PADLO = 6     # downward padding: pre + origin-move pad
+_UNIT = 7      # grid units per world unit
+_TENTRY = 8    # t of the entry point, grid units
+_ACC = 9       # accuracy, grid units
+_FRAME = 10    # 10..18: chip axes in world coordinates, rows
+_NP = 19
+
+# Rows of a split grid (147, 8) holding quadrant k's control points, in q's row order
+_QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
+                        for c in range(3) for i in range(4) for j in range(4)]
+                       for k in range(4)], np.int64)
+
+
+@njit(**JIT)
+def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, q, p, m,
+           o, d, inv, om, root, frame, pf, x):
+    """Prescale pair x (as :func:`_chip.intersect_pair` and the start of ``search``).
+
+    Fills ``q (3, 4, 4)``, the padded root box ``root (2, 3)`` and the pair's row ``pf[x]``
+    (see the column constants); returns whether the ray meets the root box.  ``m, o, d,
+    inv, om`` are (3,) scratch.  Whole arrays and indices, no views: in this loop a view's
+    reference counting costs more than the arithmetic.
+    """
+    unit, pre, acc_grid = chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy,
+                                   q, p, m, o, d, frame)
+    for c in range(3):
+        inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
+    u = 2.0 ** -53
+    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
+    t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
+    if t_in > t_out:
+        return False
+    for c in range(3):
+        pf[x, _OM + c] = om[c]
+        pf[x, _INV + c] = inv[c]
+    pf[x, _PADLO] = pre + move_pad
+    pf[x, _UNIT] = unit
+    pf[x, _TENTRY] = t_in
+    pf[x, _ACC] = acc_grid
+    for a in range(3):
+        for b in range(3):
+            pf[x, _FRAME + 3 * a + b] = frame[a, b]
+    return True
+
+
+@njit(**JIT)
+def _lane_normal(g, lane, a, b, pf, x, out):
+    """:func:`_chip.corner_normal` of quadrant (a, b) of one lane of a split grid (pair x)."""
+    i0 = 3 * a
+    j0 = 3 * b
+    r00 = 7 * i0 + j0
+    r33 = 7 * (i0 + 3) + j0 + 3
+    r03 = 7 * i0 + j0 + 3
+    r30 = 7 * (i0 + 3) + j0
+    a0 = float(g[r33, lane] - g[r00, lane])
+    a1 = float(g[49 + r33, lane] - g[49 + r00, lane])
+    a2 = float(g[98 + r33, lane] - g[98 + r00, lane])
+    b0 = float(g[r03, lane] - g[r30, lane])
+    b1 = float(g[49 + r03, lane] - g[49 + r30, lane])
+    b2 = float(g[98 + r03, lane] - g[98 + r30, lane])
+    n0 = a1 * b2 - a2 * b1
+    n1 = a2 * b0 - a0 * b2
+    n2 = a0 * b1 - a1 * b0
+    if n0 == 0.0 and n1 == 0.0 and n2 == 0.0:
+        a0 = float(g[r30, lane] - g[r00, lane] + g[r33, lane] - g[r03, lane])
+        a1 = float(g[49 + r30, lane] - g[49 + r00, lane] + g[49 + r33, lane] - g[49 + r03, lane])
+        a2 = float(g[98 + r30, lane] - g[98 + r00, lane] + g[98 + r33, lane] - g[98 + r03, lane])
+        b0 = float(g[r03, lane] - g[r00, lane] + g[r33, lane] - g[r30, lane])
+        b1 = float(g[49 + r03, lane] - g[49 + r00, lane] + g[49 + r33, lane] - g[49 + r30, lane])
+        b2 = float(g[98 + r03, lane] - g[98 + r00, lane] + g[98 + r33, lane] - g[98 + r30, lane])
+        n0 = a1 * b2 - a2 * b1
+        n1 = a2 * b0 - a0 * b2
+        n2 = a0 * b1 - a1 * b0
+    for k in range(3):
+        out[k] = (pf[x, _FRAME + k] * n0 + pf[x, _FRAME + 3 + k] * n1
+                  + pf[x, _FRAME + 6 + k] * n2)
+    nn = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    if nn > 0.0:
+        for k in range(3):
+            out[k] /= nn
+
+
+@njit(**JIT)
+def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
+               guard, accuracy, depth_pad, max_depth, q, p, m, o, d, inv, om, root, frame, pf,
+               counts, qv, lane_pair, ls, lp):
+    """Load the next pair whose root box the ray meets into ``lane``; return the pair cursor.
+
+    Pairs whose root box the ray misses count one node and are done.  ``lane_pair[lane]``
+    is left at -1 (and the lane inactive) when no pair is left.  ``m, o, d, inv, om``:
+    (3,) float scratch.
+    """
+    ls[LS_ACTIVE, lane] = 0
+    n_pairs = pair_patch.shape[0]
+    while next_pair < n_pairs:
+        x = next_pair
+        next_pair += 1
+        counts[x, 0] = 1
+        if _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame, bits, guard,
+                  accuracy, depth_pad, q, p, m, o, d, inv, om, root, frame, pf, x):
+            for c in range(3):
+                for i in range(4):
+                    for j in range(4):
+                        qv[16 * c + 4 * i + j, lane] = q[c, i, j]
+            lane_pair[lane] = x
+            ls[LS_DEPTH, lane] = 0
+            ls[LS_IU, lane] = 0
+            ls[LS_IV, lane] = 0
+            ls[LS_SUBS, lane] = 0
+            ls[LS_ACTIVE, lane] = 1
+            for c in range(3):
+                lp[LP_OM + c, lane] = pf[x, _OM + c]
+                lp[LP_INV + c, lane] = pf[x, _INV + c]
+                lp[LP_BOX + c, lane] = root[0, c]
+                lp[LP_BOX + 3 + c, lane] = root[1, c]
+            lp[LP_PADLO, lane] = pf[x, _PADLO]
+            lp[LP_PADHI, lane] = pf[x, _PADLO] + depth_pad[1]
+            lp[LP_ACC, lane] = pf[x, _ACC]
+            lp[LP_LEAF, lane] = 1.0 if max_depth <= 1 else 0.0
+            return next_pair
+    return next_pair
+
+
+@njit(**JIT)
+def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
+                 stage_length, stages, accuracy, max_results):
+    """All-intersections search of every ray/patch pair, eight lanes at a time.
+
+    Parameters
+    ----------
+    cps : (P, 4, 4, 3) float
+    pair_patch, pair_ray : (n,) int
+        The pairs, in the order their results are reported.
+    origins, dirs : (R, 3) float
+        World rays, unit directions.
+    world_frame : bool
+    bits, guard, max_depth, stage_length, stages : int
+        As :class:`solidray.kernel.KernelConfig`.
+    accuracy : float
+        World-unit accuracy requirement, 0 for none.
+    max_results : int
+        A pair with more results is abandoned and flagged.
+
+    Returns
+    -------
+    res_i : (k, 4) int
+        Per result: pair, iu, iv, depth.
+    res_f : (k, 5) float
+        Per result: t_in, t_out (world), normal (3).
+    counts : (n, 3) int
+        Per pair: nodes, subdivisions, results.
+    overflow : (n,) bool
+        Pairs abandoned for exceeding ``max_results`` (their rows are not in ``res_*``).
+    """
+    n_pairs = pair_patch.shape[0]
+    W = LANES
+    counts = np.zeros((n_pairs, 3), np.int64)
+    overflow = np.zeros(n_pairs, np.bool_)
+    pf = np.zeros((n_pairs, _NP))
+    cap = max(64, 4 * n_pairs)
+    res_i = np.empty((cap, 4), np.int64)
+    res_f = np.empty((cap, 5))
+    n_res = 0
+
+    # The padding table of the rounding model, less the pair's own `pre` and move pad
+    depth_pad = np.empty(max_depth + 1)
+    store = np.zeros(max_depth + 1, np.bool_)
+    pad_table(max_depth, guard, stage_length, stages, 0.0, depth_pad, store)
+    u = 2.0 ** -53
+    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+
+    # The common path (one quadrant to go on with, no result) runs in `advance` when the
+    # padding grows by the same step at every level (no stage stores)
+    pad_step = depth_pad[1] - depth_pad[0] if max_depth >= 1 else 0.0
+    fast_ok = stages == 1
+    for dd in range(max_depth):
+        if depth_pad[dd + 1] - depth_pad[dd] != pad_step:
+            fast_ok = False
+
+    # Lane state: current subpatch (SIMD layout), its split and tests, and bookkeeping
+    qv = np.zeros((48, W), np.int64)
+    gv = np.zeros((147, W), np.int64)
+    kb = np.zeros((24, W), np.int64)
+    lp = np.zeros((LP_ROWS, W))
+    lp[LP_BOX + 3:LP_BOX + 6] = 1.0
+    bv = np.zeros((24, W))
+    tv = np.zeros((8, W))
+    code = np.zeros((CODE_ROWS, W), np.int64)
+    sel = np.full(W, -1, np.int64)
+    lane_pair = np.full(W, -1, np.int64)
+    ls = np.zeros((LS_ROWS, W), np.int64)
+    s_cap = 3 * max_depth + 2
+    st_q = np.empty((W, s_cap, 48), np.int64)
+    st_m = np.empty((W, s_cap, 3), np.int64)
+    st_b = np.empty((W, s_cap, 6))
+    st_n = np.zeros(W, np.int64)
+    # Scratch
+    q = np.empty((3, 4, 4), np.int64)
+    p = np.empty((4, 4, 3))
+    m = np.empty(3)
+    o = np.empty(3)
+    d = np.empty(3)
+    inv = np.empty(3)
+    om = np.empty(3)
+    root = np.empty((2, 3))
+    frame = np.empty((3, 3))
+    nrm = np.empty(3)
+
+    next_pair = 0
+    active = 0
+    for lane in range(W):
+        next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                               world_frame, bits, guard, accuracy, depth_pad, max_depth, q, p,
+                               m, o, d, inv, om, root, frame, pf, counts, qv,
+                               lane_pair, ls, lp)
+        if lane_pair[lane] >= 0:
+            active += 1
+
+    while active > 0:
+        # Split all eight current subpatches, test their quadrants, and move the lanes on
+        # the common path one level down, at once
+        split_extents(qv, gv, kb)
+        quadrant_tests(kb, lp, widen, bv, tv, code)
+        slow = advance(code, ls, lp, sel, max_depth - 1, pad_step, fast_ok)
+        idle = slow  # slow lanes that will pop or take a new pair
+        todo = slow
+        while todo != 0:
+            lane = lowest_lane(todo)
+            todo &= todo - 1
+            x = lane_pair[lane]
+            cd = ls[LS_DEPTH, lane] + 1
+            iu = ls[LS_IU, lane]
+            iv = ls[LS_IV, lane]
+            nk = code[CODE_DESCEND, lane]
+            if code[CODE_RESULTS, lane] > 0:
+                for k in range(4):
+                    if code[k, lane] != 2:
+                        continue
+                    # A result: world t rounded outwards, normal from the corners
+                    counts[x, 2] += 1
+                    if counts[x, 2] > max_results:
+                        overflow[x] = True
+                        break
+                    if n_res >= cap:
+                        cap *= 2
+                        res_i = grown(res_i, n_res, cap)
+                        res_f = grown(res_f, n_res, cap)
+                    a = k // 2
+                    b = k % 2
+                    unit = pf[x, _UNIT]
+                    sa = pf[x, _TENTRY] + tv[2 * k, lane]
+                    sb = pf[x, _TENTRY] + tv[2 * k + 1, lane]
+                    _lane_normal(gv, lane, a, b, pf, x, nrm)
+                    res_i[n_res, 0] = x
+                    res_i[n_res, 1] = 2 * iu + a
+                    res_i[n_res, 2] = 2 * iv + b
+                    res_i[n_res, 3] = cd
+                    res_f[n_res, 0] = (sa - abs(sa) * 2.0 * u) / unit
+                    res_f[n_res, 1] = (sb + abs(sb) * 2.0 * u) / unit
+                    res_f[n_res, 2] = nrm[0]
+                    res_f[n_res, 3] = nrm[1]
+                    res_f[n_res, 4] = nrm[2]
+                    n_res += 1
+                if overflow[x]:
+                    nk = 0
+                    st_n[lane] = 0
+            if nk == 0:
+                continue  # pops, or takes a new pair, once the others have moved on
+            # Go on with the first quadrant (take_quadrants loads it); push the others
+            k0 = code[CODE_FIRST, lane]
+            trunc = store[cd]
+            for k in range(k0 + 1, 4):
+                if code[k, lane] != 1:
+                    continue
+                a = k // 2
+                b = k % 2
+                s = st_n[lane]
+                for y in range(48):
+                    v = gv[_QUAD_ROWS[k, y], lane]
+                    if trunc:
+                        # A stage boundary: stored back in L bits
+                        v = (v >> guard) << guard
+                    st_q[lane, s, y] = v
+                for z in range(6):
+                    st_b[lane, s, z] = bv[6 * k + z, lane]
+                st_m[lane, s, 0] = cd
+                st_m[lane, s, 1] = 2 * iu + a
+                st_m[lane, s, 2] = 2 * iv + b
+                st_n[lane] = s + 1
+            idle &= ~(np.int64(1) << lane)
+            sel[lane] = k0
+            ls[LS_DEPTH, lane] = cd
+            ls[LS_IU, lane] = 2 * iu + k0 // 2
+            ls[LS_IV, lane] = 2 * iv + k0 % 2
+            lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(cd + 1, max_depth)]
+            lp[LP_LEAF, lane] = 1.0 if cd + 1 >= max_depth else 0.0
+        # Lanes going on with a quadrant load it, all at once
+        take_quadrants(gv, sel, qv, bv, lp)
+        while idle != 0:
+            lane = lowest_lane(idle)
+            idle &= idle - 1
+            if st_n[lane] > 0:
+                # Pop
+                s = st_n[lane] - 1
+                st_n[lane] = s
+                for y in range(48):
+                    qv[y, lane] = st_q[lane, s, y]
+                for c in range(3):
+                    ls[LS_DEPTH + c, lane] = st_m[lane, s, c]
+                    lp[LP_BOX + c, lane] = st_b[lane, s, 2 * c]
+                    lp[LP_BOX + 3 + c, lane] = st_b[lane, s, 2 * c + 1]
+                dn = st_m[lane, s, 0] + 1
+                lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(dn, max_depth)]
+                lp[LP_LEAF, lane] = 1.0 if dn >= max_depth else 0.0
+                continue
+            # This pair is done: count its subdivisions, take the next pair
+            x = lane_pair[lane]
+            counts[x, 0] += 4 * ls[LS_SUBS, lane]
+            counts[x, 1] += ls[LS_SUBS, lane]
+            lane_pair[lane] = -1
+            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                                   world_frame, bits, guard, accuracy, depth_pad, max_depth, q,
+                                   p, m, o, d, inv, om, root, frame, pf, counts, qv,
+                                   lane_pair, ls, lp)
+            if lane_pair[lane] < 0:
+                active -= 1
+        if stages > 1:
+            for lane in range(W):
+                if sel[lane] >= 0 and store[ls[LS_DEPTH, lane]]:
+                    for y in range(48):
+                        qv[y, lane] = (qv[y, lane] >> guard) << guard
+
+    # Drop what abandoned pairs reported before they overflowed
+    keep = 0
+    for y in range(n_res):
+        if not overflow[res_i[y, 0]]:
+            if keep != y:
+                res_i[keep] = res_i[y]
+                res_f[keep] = res_f[y]
+            keep += 1
+    return res_i[:keep], res_f[:keep], counts, overflow
