@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["bernstein", "grid_points", "grid_derivatives", "patch_derivatives",
+__all__ = ["bernstein", "grid_points", "grid_derivatives", "patch_derivatives", "eval_patch_at",
            "segment_matrix", "subpatch"]
 
 
@@ -162,3 +162,56 @@ def subpatch(control_points, u0, u1, v0, v1) -> np.ndarray:
     mu = segment_matrix(u0, u1)
     mv = segment_matrix(v0, v1)
     return np.einsum("nki,nlj,nijc->nklc", mu, mv, cp, optimize=True)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def eval_patch_at(cp, p, x, y):
+    """S, dS/du, dS/dv of one patch at one (u, v), for compiled callers.
+
+    The same operations in the same order as :func:`patch_derivatives` (bit for bit), the
+    three coordinates interleaved; inlined into the caller, and returning scalars, so that
+    a call costs no reference counting.
+
+    Parameters
+    ----------
+    cp : (P, 4, 4, 3) float
+    p : int
+        Patch index in ``cp``.
+    x, y : float
+        u and v.
+
+    Returns
+    -------
+    tuple of 9 float
+        ``Sx, Sy, Sz, Sux, Suy, Suz, Svx, Svy, Svz``.
+    """
+    bu = ((1 - x) ** 3, 3 * x * (1 - x) ** 2, 3 * x * x * (1 - x), x ** 3)
+    bv = ((1 - y) ** 3, 3 * y * (1 - y) ** 2, 3 * y * y * (1 - y), y ** 3)
+    du = (-3 * (1 - x) ** 2, 3 * (1 - x) ** 2 - 6 * x * (1 - x), 6 * x * (1 - x) - 3 * x * x, 3 * x * x)
+    dv = (-3 * (1 - y) ** 2, 3 * (1 - y) ** 2 - 6 * y * (1 - y), 6 * y * (1 - y) - 3 * y * y, 3 * y * y)
+    s0x = s0y = s0z = 0.0
+    s1x = s1y = s1z = 0.0
+    s2x = s2y = s2z = 0.0
+    for i in range(4):
+        r0x = r0y = r0z = 0.0
+        r1x = r1y = r1z = 0.0
+        for j in range(4):
+            qx = cp[p, i, j, 0]
+            qy = cp[p, i, j, 1]
+            qz = cp[p, i, j, 2]
+            r0x += bv[j] * qx
+            r0y += bv[j] * qy
+            r0z += bv[j] * qz
+            r1x += dv[j] * qx
+            r1y += dv[j] * qy
+            r1z += dv[j] * qz
+        s0x += bu[i] * r0x
+        s0y += bu[i] * r0y
+        s0z += bu[i] * r0z
+        s1x += du[i] * r0x
+        s1y += du[i] * r0y
+        s1z += du[i] * r0z
+        s2x += bu[i] * r1x
+        s2y += bu[i] * r1y
+        s2z += bu[i] * r1z
+    return s0x, s0y, s0z, s1x, s1y, s1z, s2x, s2y, s2z

@@ -29,16 +29,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from . import tolerances
 from .allhits import Hits, all_hits, build_bvh, check_rays
-from .bezier import patch_derivatives
+from .bezier import eval_patch_at, patch_derivatives
 from .kernel import KernelConfig
 from .kernel._chip import JIT
 from .patchset import PatchSet
 
 __all__ = ["Spans", "Crossings", "spans", "crossings_from_hits", "patch_derivatives"]
+
+# Compiled kernels take numpy's division semantics (inf / NaN, no ZeroDivisionError)
+_JIT = dict(JIT, error_model="numpy")
 
 #: Reasons a ray is inconsistent, by code.
 REASONS = ("count goes negative", "count exceeds one", "count does not return to zero",
@@ -136,99 +142,488 @@ class Spans:
 
 
 # ---------------------------------------------------------------------------------------
-# Patch evaluation (float64, vectorized)
+# Compiled helpers: numpy's semantics, operation for operation
+#
+# The kernels below reproduce, bit for bit, what the vectorized numpy formulation of the
+# same steps computes (np.minimum/maximum/clip on ties and NaN, the summation order of
+# np.linalg.norm and np.einsum over rows of 3, LAPACK's 3x3 LU solve, numpy's sort order
+# with NaN last), so that the crossings do not depend on how the work is laid out.
 
 
-def _outward_normals(cp, index, sign, u, v, fallback):
-    """Unit outward normals ``sign (Su x Sv)``; ``fallback`` where that vanishes (poles)."""
-    _, Su, Sv = patch_derivatives(cp, u, v, index)
-    n = np.cross(Su, Sv)
-    nn = np.linalg.norm(n, axis=1)
-    scale = np.linalg.norm(Su, axis=1) * np.linalg.norm(Sv, axis=1)
-    good = nn > tolerances.DEGENERATE_NORMAL_REL * scale
-    out = np.where(good[:, None], n / np.where(good, nn, 1.0)[:, None], fallback)
-    return out * sign[:, None]
+@intrinsic
+def _fma(typingctx, a, b, c):
+    # a * b + c with one rounding (llvm.fma: exact on every target, in hardware or not)
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        f64 = ir.DoubleType()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f64, [f64] * 3),
+                                            "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@njit(**_JIT)
+def _minimum(a, b):
+    # np.minimum: NaN wins, a tie gives the second argument
+    if a < b or a != a:
+        return a
+    return b
+
+
+@njit(**_JIT)
+def _maximum(a, b):
+    # np.maximum: NaN wins, a tie gives the second argument
+    if a > b or a != a:
+        return a
+    return b
+
+
+@njit(**_JIT)
+def _same(a, b):
+    # a and b are the same float bit for bit (NaN never is)
+    return a == b and np.copysign(1.0, a) == np.copysign(1.0, b)
+
+
+@njit(**_JIT)
+def _clip(x, lo, hi):
+    # np.clip
+    return _minimum(_maximum(x, lo), hi)
+
+
+@njit(**_JIT)
+def _norm3(x0, x1, x2):
+    # np.linalg.norm of a row of 3
+    return np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
+
+
+@njit(**_JIT)
+def _dot3(a0, a1, a2, b0, b1, b2):
+    # np.einsum("ij,ij->i") of a row of 3 (its SIMD kernel pairs lanes 0 and 2)
+    return (a0 * b0 + a2 * b2) + a1 * b1
+
+
+@njit(**_JIT, inline="always")
+def _lu_solve3(a00, a01, a02, a10, a11, a12, a20, a21, a22, f0, f1, f2):
+    """Solve ``A x = f`` for one 3x3 system like np.linalg.solve (LAPACK getrf + getrs).
+
+    Parameters
+    ----------
+    a00 ... a22 : float
+        ``A`` by rows.
+    f0, f1, f2 : float
+
+    Returns
+    -------
+    ok : bool
+        Whether np.linalg.det(A) is finite and non-zero (numpy takes it as
+        ``sign * exp(sum log |u_ii|)`` of the same LU factors); x is only solved then.
+    x0, x1, x2 : float
+
+    Notes
+    -----
+    The operation order is OpenBLAS's: getf2 is left-looking (dot and gemv updates, the
+    column below the pivot scaled by the pivot's reciprocal), getrs runs the two triangular
+    solves column by column with axpy, and its kernels fuse multiply-adds.  Checked
+    against np.linalg.solve on many systems (tests/test_grouping.py).
+    """
+    # getf2, column 0: pivot (the first largest), row swap, scale by the reciprocal
+    p0 = 0
+    big = abs(a00)
+    if abs(a10) > big:
+        p0 = 1
+        big = abs(a10)
+    if abs(a20) > big:
+        p0 = 2
+    if p0 == 1:
+        a00, a01, a02, f0, a10, a11, a12, f1 = a10, a11, a12, f1, a00, a01, a02, f0
+    elif p0 == 2:
+        a00, a01, a02, f0, a20, a21, a22, f2 = a20, a21, a22, f2, a00, a01, a02, f0
+    if a00 == 0.0:
+        return False, 0.0, 0.0, 0.0
+    r = 1.0 / a00
+    l10 = a10 * r
+    l20 = a20 * r
+    # column 1: gemv update, pivot, scale
+    b1 = a11 - l10 * a01
+    b2 = a21 - l20 * a01
+    if abs(b2) > abs(b1):
+        l10, b1, a12, f1, l20, b2, a22, f2 = l20, b2, a22, f2, l10, b1, a12, f1
+    if b1 == 0.0:
+        return False, 0.0, 0.0, 0.0
+    l21 = b2 * (1.0 / b1)
+    # column 2: dot update of row 1, gemv update of row 2
+    u12 = a12 - l10 * a02
+    u22 = a22 - _fma(l21, u12, l20 * a02)
+    if u22 == 0.0:
+        return False, 0.0, 0.0, 0.0
+    # numpy's det is finite and non-zero whenever the plain product of the pivots is far
+    # inside the float range (always, but for extreme scales: then it is taken numpy's way)
+    prod = abs(a00) * abs(b1) * abs(u22)
+    if not (1e-300 <= prod <= 1e300):
+        det = np.exp((np.log(abs(a00)) + np.log(abs(b1))) + np.log(abs(u22)))
+        if not np.isfinite(det) or det == 0.0:
+            return False, 0.0, 0.0, 0.0
+    # getrs (rows already swapped): unit lower, then upper triangular solve by axpy
+    y1 = _fma(-f0, l10, f1)
+    y2 = _fma(-f0, l20, f2)
+    y2 = _fma(-y1, l21, y2)
+    x2 = y2 / u22
+    y1 = _fma(-x2, u12, y1)
+    y0 = _fma(-x2, a02, f0)
+    x1 = y1 / b1
+    y0 = _fma(-x1, a01, y0)
+    return True, y0 / a00, x1, x2
+
+
+@njit(**_JIT)
+def _before(ka, fa, kb, fb):
+    # (ka, fa) sorts strictly before (kb, fb): lexicographic, NaN last as numpy sorts
+    if ka != kb:
+        return ka < kb
+    return fa < fb or (fb != fb and fa == fa)
+
+
+@njit(**_JIT)
+def _sort_run(idx, lo, hi, key, val, tmp):
+    # Stable sort of idx[lo:hi] by (key[idx], val[idx]): insertion for short runs, merging
+    # for long ones (a ray grazing a face has thousands of results)
+    if hi - lo <= 32:
+        for a in range(lo + 1, hi):
+            x = idx[a]
+            b = a - 1
+            while b >= lo and _before(key[x], val[x], key[idx[b]], val[idx[b]]):
+                idx[b + 1] = idx[b]
+                b -= 1
+            idx[b + 1] = x
+        return
+    mid = (lo + hi) // 2
+    _sort_run(idx, lo, mid, key, val, tmp)
+    _sort_run(idx, mid, hi, key, val, tmp)
+    i, j, k = lo, mid, lo
+    while i < mid and j < hi:
+        if _before(key[idx[j]], val[idx[j]], key[idx[i]], val[idx[i]]):
+            tmp[k] = idx[j]
+            j += 1
+        else:
+            tmp[k] = idx[i]
+            i += 1
+        k += 1
+    while i < mid:
+        tmp[k] = idx[i]
+        i += 1
+        k += 1
+    while j < hi:
+        tmp[k] = idx[j]
+        j += 1
+        k += 1
+    idx[lo:hi] = tmp[lo:hi]
+
+
+@njit(**_JIT)
+def _order_by_ray(idx, ray, key, val):
+    # Sort idx (already in ray order) by (ray, key, val) stably, one ray's run at a time
+    tmp = np.empty_like(idx)
+    n = idx.shape[0]
+    a = 0
+    while a < n:
+        b = a + 1
+        while b < n and ray[idx[b]] == ray[idx[a]]:
+            b += 1
+        _sort_run(idx, a, b, key, val, tmp)
+        a = b
+    return idx
+
+
+@njit(**_JIT)
+def _is_sorted(ray, solid, t):
+    # Rows already in np.lexsort((t, solid, ray)) order (so that sort is the identity)
+    for k in range(1, ray.shape[0]):
+        if ray[k] != ray[k - 1]:
+            if ray[k] < ray[k - 1]:
+                return False
+        elif _before(solid[k], t[k], solid[k - 1], t[k - 1]):
+            return False
+    return True
+
+
+def _lexsort3(ray, solid, t):
+    """np.lexsort((t, solid, ray)), skipping the sort when the rows are in order already."""
+    if _is_sorted(ray, solid, t):
+        return np.arange(ray.shape[0])
+    return np.lexsort((t, solid, ray))
+
+
+@njit(**_JIT, inline="always")
+def _outward_normal(cp, p, sign, x, y, f0, f1, f2, degenerate_rel):
+    # Unit outward normal sign (Su x Sv) at (x, y) of patch p; the fallback (f0, f1, f2)
+    # where Su x Sv vanishes (poles)
+    _, _, _, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, x, y)
+    n0 = uy * vz - uz * vy
+    n1 = uz * vx - ux * vz
+    n2 = ux * vy - uy * vx
+    nn = _norm3(n0, n1, n2)
+    if nn > degenerate_rel * (_norm3(ux, uy, uz) * _norm3(vx, vy, vz)):
+        return n0 / nn * sign, n1 / nn * sign, n2 / nn * sign
+    return f0 * sign, f1 * sign, f2 * sign
+
+
+@njit(**_JIT)
+def _outward_normals(cp, index, sign, u, v, fallback, degenerate_rel):
+    """Unit outward normals ``sign (Su x Sv)``; ``fallback`` where that vanishes.
+
+    Parameters
+    ----------
+    cp : (P, 4, 4, 3) float
+    index : (n,) int
+        Patch of each query.
+    sign : (n,) float
+        Orientation (+1 / -1) of each query's patch.
+    u, v : (n,) float
+    fallback : (n, 3) float
+        Normals for degenerate points (sphere poles, cone apices).
+    degenerate_rel : float
+        ``|Su x Sv|`` at most this fraction of ``|Su| |Sv|`` is degenerate.
+
+    Returns
+    -------
+    (n, 3) float
+    """
+    n = u.shape[0]
+    out = np.empty((n, 3))
+    for k in range(n):
+        out[k, 0], out[k, 1], out[k, 2] = _outward_normal(
+            cp, index[k], sign[k], u[k], v[k], fallback[k, 0], fallback[k, 1],
+            fallback[k, 2], degenerate_rel)
+    return out
 
 
 # ---------------------------------------------------------------------------------------
 # Step 1: intersections within a patch
 
 
-@njit(**JIT)
-def _cluster(order, ray, patch, u0, u1, v0, v1, t_in, t_out):
-    # Union-find over results of one (ray, patch), swept in t_in order
-    n = order.shape[0]
+@njit(**_JIT)
+def _hit_order(ray, patch, t_in):
+    """np.lexsort((t_in, patch, ray)) of the results.
+
+    all_hits gives them in ray order; each ray's run is then sorted on its own.
+
+    Parameters
+    ----------
+    ray, patch : (n,) int
+    t_in : (n,) float
+
+    Returns
+    -------
+    (n,) int
+    """
+    n = ray.shape[0]
+    in_ray_order = True
+    for i in range(1, n):
+        if ray[i] < ray[i - 1]:
+            in_ray_order = False
+            break
+    idx = np.arange(n) if in_ray_order else np.argsort(ray, kind="mergesort")
+    return _order_by_ray(idx, ray, patch, t_in)
+
+
+@njit(**_JIT, inline="always")
+def _root(parent, x):
+    # Union-find root, halving the path
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(**_JIT)
+def _cluster(ray, patch, u0, u1, v0, v1, t_in, t_out):
+    """Connected components of overlapping results of one (ray, patch).
+
+    Parameters
+    ----------
+    ray, patch : (n,) int
+    u0, u1, v0, v1, t_in, t_out : (n,) float
+        The results in (ray, patch, t_in) order.
+
+    Returns
+    -------
+    (n,) int
+        Per result, the first result of its component: two results are connected when
+        their parameter boxes touch or overlap and their t-intervals overlap.
+    """
+    n = ray.shape[0]
     parent = np.arange(n)
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
     start = 0
     while start < n:
-        end = start
-        r0 = ray[order[start]]
-        p0 = patch[order[start]]
-        while end < n and ray[order[end]] == r0 and patch[order[end]] == p0:
+        end = start + 1
+        while end < n and ray[end] == ray[start] and patch[end] == patch[start]:
             end += 1
+        # Sweep in t_in order: later results starting after a's t_out cannot meet a
         for a in range(start, end):
-            ia = order[a]
             for b in range(a + 1, end):
-                ib = order[b]
-                if t_in[ib] > t_out[ia]:
+                if t_in[b] > t_out[a]:
                     break
-                if (u0[ib] <= u1[ia] and u0[ia] <= u1[ib] and v0[ib] <= v1[ia]
-                        and v0[ia] <= v1[ib] and t_in[ia] <= t_out[ib]):
-                    ra = find(a)
-                    rb = find(b)
+                # all five tests at once (no branch per test: they are unpredictable)
+                if ((u0[b] <= u1[a]) & (u0[a] <= u1[b]) & (v0[b] <= v1[a])
+                        & (v0[a] <= v1[b]) & (t_in[a] <= t_out[b])):
+                    ra = _root(parent, a)
+                    rb = _root(parent, b)
                     if ra != rb:
                         parent[max(ra, rb)] = min(ra, rb)
         start = end
-    label = np.empty(n, np.int64)
     for a in range(n):
-        label[a] = find(a)
-    return label
+        parent[a] = _root(parent, a)
+    return parent
 
 
-def _refine(cp, index, o, d, u, v, t, iterations):
-    """Newton on S(u, v) - o - t d = 0 from the chip's averages.
+@njit(**_JIT)
+def _intersections(ray, patch, u0, u1, v0, v1, t_in, t_out):
+    """Results grouped into intersections, and the intersections' summaries.
 
-    Returns the polished (u, v, t) where it converged (residual below
-    ``NEWTON_RESIDUAL_REL`` of the patch size) and the averages elsewhere (tangencies,
-    where the Jacobian is singular), with the mask of convergence.  The polished (u, v) may
-    lie off [0, 1]^2: the caller decides what that means.
+    Parameters
+    ----------
+    ray, patch : (n,) int
+    u0, u1, v0, v1, t_in, t_out : (n,) float
+        The results (:class:`solidray.allhits.Hits`).
+
+    Returns
+    -------
+    inter_of : (n,) int
+        Intersection of each result; intersections are numbered in (ray, patch, t_in)
+        order of their first result.
+    first : (m,) int
+        Lowest-numbered result of each intersection.
+    u, v, t : (m,) float
+        Means of the results' centres (summed in result order).
+    t_lo, t_hi : (m,) float
+        Bounding t-interval of the results.
     """
-    uu, vv, tt = u.copy(), v.copy(), t.copy()
-    for _ in range(iterations):
-        S, Su, Sv = patch_derivatives(cp, uu, vv, index)
-        F = S - o - tt[:, None] * d
-        J = np.stack([Su, Sv, -d], axis=-1)
-        det = np.linalg.det(J)
-        ok = np.isfinite(det) & (det != 0.0)
-        step = np.zeros_like(F)
-        if ok.any():
-            step[ok] = np.linalg.solve(J[ok], F[ok][..., None])[..., 0]
-        # Damp steps that leave the neighbourhood of the patch
-        step = np.clip(step, -1.0, 1.0)
-        uu -= step[:, 0]
-        vv -= step[:, 1]
-        tt -= step[:, 2]
-    S, _, _ = patch_derivatives(cp, uu, vv, index)
-    res = np.linalg.norm(S - o - tt[:, None] * d, axis=1)
-    size_all = np.linalg.norm(cp.max(axis=(1, 2)) - cp.min(axis=(1, 2)), axis=1)
-    size = size_all[index]
-    good = (np.isfinite(res) & (res <= tolerances.NEWTON_RESIDUAL_REL * size)
-            & (np.abs(uu - 0.5) < 1.0) & (np.abs(vv - 0.5) < 1.0))
-    return np.where(good, uu, u), np.where(good, vv, v), np.where(good, tt, t), good
+    n = ray.shape[0]
+    order = _hit_order(ray, patch, t_in)
+    # The results in that order, contiguous for the sweep
+    s_ray = np.empty(n, np.int64)
+    s_patch = np.empty(n, np.int64)
+    s_box = np.empty((6, n))
+    for a in range(n):
+        i = order[a]
+        s_ray[a] = ray[i]
+        s_patch[a] = patch[i]
+        s_box[0, a] = u0[i]
+        s_box[1, a] = u1[i]
+        s_box[2, a] = v0[i]
+        s_box[3, a] = v1[i]
+        s_box[4, a] = t_in[i]
+        s_box[5, a] = t_out[i]
+    label = _cluster(s_ray, s_patch, s_box[0], s_box[1], s_box[2], s_box[3], s_box[4],
+                     s_box[5])
+    # Number the clusters by their root (their first position in order)
+    inter_of = np.empty(n, np.int64)
+    num = np.empty(n, np.int64)
+    m = 0
+    for a in range(n):
+        if label[a] == a:
+            num[a] = m
+            m += 1
+        inter_of[order[a]] = num[label[a]]
+    # Sums in result order, as np.bincount does; boxes as np.minimum.at / maximum.at
+    cnt = np.zeros(m)
+    su = np.zeros(m)
+    sv = np.zeros(m)
+    st = np.zeros(m)
+    first = np.full(m, n, np.int64)
+    t_lo = np.full(m, np.inf)
+    t_hi = np.full(m, -np.inf)
+    for i in range(n):
+        g = inter_of[i]
+        cnt[g] += 1.0
+        su[g] += 0.5 * (u0[i] + u1[i])
+        sv[g] += 0.5 * (v0[i] + v1[i])
+        st[g] += 0.5 * (t_in[i] + t_out[i])
+        if i < first[g]:
+            first[g] = i
+        t_lo[g] = _minimum(t_lo[g], t_in[i])
+        t_hi[g] = _maximum(t_hi[g], t_out[i])
+    return inter_of, first, su / cnt, sv / cnt, st / cnt, t_lo, t_hi
+
+
+@njit(**_JIT)
+def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, iterations,
+            residual_rel, band):
+    """Newton on S(u, v) - o - t d = 0 from the chip's averages, in place.
+
+    Where it converges (residual at most ``residual_rel`` of the patch's size, (u, v)
+    within 1 of the domain's centre) the root replaces the averages and widens the
+    intersection's t-interval by ``band`` around it; a converged root off the domain by
+    more than ``band`` (in world distance) drops the intersection (``keep``): the ray only
+    passed through the chip's padding, which is what lets a crack show.  Elsewhere
+    (tangencies, where the Jacobian is singular) the averages stay.  (u, v) end clipped to
+    [0, 1].
+
+    Parameters
+    ----------
+    cp : (P, 4, 4, 3) float
+    size : (P,) float
+        Diagonal of each patch's control-point box.
+    patch, ray : (m,) int
+        Of each intersection.
+    o, d : (R, 3) float
+        The rays; d unit length.
+    u, v, t, t_lo, t_hi : (m,) float
+        Updated.
+    keep : (m,) bool
+        Updated.
+    iterations : int
+    residual_rel, band : float
+    """
+    for k in range(u.shape[0]):
+        p = patch[k]
+        ox, oy, oz = o[ray[k], 0], o[ray[k], 1], o[ray[k], 2]
+        dx, dy, dz = d[ray[k], 0], d[ray[k], 1], d[ray[k], 2]
+        uu, vv, tt = u[k], v[k], t[k]
+        for _ in range(iterations):
+            sx, sy, sz, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, uu, vv)
+            ok, s0, s1, s2 = _lu_solve3(ux, vx, -dx, uy, vy, -dy, uz, vz, -dz,
+                                        sx - ox - tt * dx, sy - oy - tt * dy,
+                                        sz - oz - tt * dz)
+            if not ok:
+                break   # singular: no step, now or later
+            # Damp steps that leave the neighbourhood of the patch
+            u1 = uu - _clip(s0, -1.0, 1.0)
+            v1 = vv - _clip(s1, -1.0, 1.0)
+            t1 = tt - _clip(s2, -1.0, 1.0)
+            if _same(u1, uu) and _same(v1, vv) and _same(t1, tt):
+                break   # a fixed point: the remaining steps would repeat this one
+            uu, vv, tt = u1, v1, t1
+        sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
+        res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
+        if not (np.isfinite(res) and res <= residual_rel * size[p]
+                and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
+            u[k] = _clip(u[k], 0.0, 1.0)
+            v[k] = _clip(v[k], 0.0, 1.0)
+            continue
+        # A grazing ray can hit several separate runs of padded boxes near one crossing;
+        # they all polish to the same root, so the root joins their t-intervals.
+        t_lo[k] = _minimum(t_lo[k], tt - band)
+        t_hi[k] = _maximum(t_hi[k], tt + band)
+        # Off the domain by more than the band, measured through |Su|, |Sv| at the edge
+        _, _, _, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, _clip(uu, 0.0, 1.0),
+                                                        _clip(vv, 0.0, 1.0))
+        su = band / _norm3(ux, uy, uz)
+        sv = band / _norm3(vx, vy, vz)
+        if uu < -su or uu > 1 + su or vv < -sv or vv > 1 + sv:
+            keep[k] = False
+        u[k] = _clip(uu, 0.0, 1.0)
+        v[k] = _clip(vv, 0.0, 1.0)
+        t[k] = tt
 
 
 # ---------------------------------------------------------------------------------------
 # Steps 3 and 4: crossings and their classification
 
 
-@njit(**JIT)
+@njit(**_JIT)
 def _merge(order, ray, solid, t_lo, t_hi):
     # Crossing id per intersection (-1 where not in order): overlapping t-intervals of one
     # (ray, solid) chain up
@@ -251,28 +646,145 @@ def _merge(order, ray, solid, t_lo, t_hi):
     return gid, g + 1
 
 
-@njit(**JIT)
-def _classify(order, group, side, n_groups):
-    # Net of each crossing from its first and last non-grazing results along the ray
-    first = np.zeros(n_groups, np.int64)
-    last = np.zeros(n_groups, np.int64)
-    for a in range(order.shape[0]):
-        r = order[a]
-        s = side[r]
+@njit(**_JIT)
+def _crossings(keep, ray, solid, t, t_lo, t_hi):
+    """Kept intersections merged into crossings, with the crossings' summaries.
+
+    Parameters
+    ----------
+    keep : (m,) bool
+    ray, solid : (m,) int
+        Of each intersection, ``ray`` non-decreasing.
+    t, t_lo, t_hi : (m,) float
+
+    Returns
+    -------
+    group : (m,) int
+        Crossing of each intersection (-1 where not kept); crossings are numbered in
+        (ray, solid, t_lo) order.
+    first : (g,) int
+        The first intersection (in that order) of each crossing.
+    t, t_lo, t_hi : (g,) float
+        Mean t of its intersections (summed in that order) and bounding t-interval.
+    """
+    kept = np.nonzero(keep)[0]
+    korder = _order_by_ray(kept, ray, solid, t_lo)
+    group, n_groups = _merge(korder, ray, solid, t_lo, t_hi)
+    cnt = np.zeros(n_groups)
+    g_t = np.zeros(n_groups)
+    g_first = np.full(n_groups, -1, np.int64)
+    g_lo = np.full(n_groups, np.inf)
+    g_hi = np.full(n_groups, -np.inf)
+    for a in range(korder.shape[0]):
+        i = korder[a]
+        g = group[i]
+        cnt[g] += 1.0
+        g_t[g] += t[i]
+        if g_first[g] < 0:
+            g_first[g] = i
+        g_lo[g] = _minimum(g_lo[g], t_lo[i])
+        g_hi[g] = _maximum(g_hi[g], t_hi[i])
+    return group, g_first, g_t / cnt, g_lo, g_hi
+
+
+@njit(**_JIT)
+def _classify(cp, sign, ray, patch, u0, u1, v0, v1, t_in, t_out, normal, d, crossing,
+              n_groups, grazing_cos, degenerate_rel):
+    """Net of each crossing (+1 entry, -1 exit, 0 touch) from its results' exact normals.
+
+    Along the ray, the first and the last result of a crossing that is not grazing tell
+    which side the ray comes from and goes to: ``(side_first + side_last) // 2`` with
+    side = -sign(n . d), 0 where ``|n . d| <= grazing_cos``.
+
+    Parameters
+    ----------
+    cp : (P, 4, 4, 3) float
+    sign : (P,) float
+        Orientation of each patch.
+    ray, patch : (n,) int
+    u0, u1, v0, v1, t_in, t_out : (n,) float
+    normal : (n, 3) float
+        The results (:class:`solidray.allhits.Hits`).
+    d : (R, 3) float
+        Unit directions.
+    crossing : (n,) int
+        Crossing of each result, -1 for results of dropped intersections.
+    n_groups : int
+    grazing_cos, degenerate_rel : float
+
+    Returns
+    -------
+    (n_groups,) int
+    """
+    def side(i):
+        # -sign(n . d) of result i, 0 where grazing
+        p = patch[i]
+        r = ray[i]
+        n0, n1, n2 = _outward_normal(cp, p, sign[p], 0.5 * (u0[i] + u1[i]),
+                                     0.5 * (v0[i] + v1[i]), normal[i, 0], normal[i, 1],
+                                     normal[i, 2], degenerate_rel)
+        cosd = _dot3(n0, n1, n2, d[r, 0], d[r, 1], d[r, 2])
+        if cosd < -grazing_cos:
+            return 1
+        if cosd > grazing_cos:
+            return -1
+        return 0
+
+    # The first and last result of each crossing in (t, result) order (a stable sort's);
+    # where neither is grazing they are the answer, and only they need a normal
+    n = ray.shape[0]
+    lo_t = np.empty(n_groups)
+    lo_i = np.full(n_groups, -1, np.int64)
+    hi_t = np.empty(n_groups)
+    hi_i = np.full(n_groups, -1, np.int64)
+    for i in range(n):
+        g = crossing[i]
+        if g < 0:
+            continue
+        ti = 0.5 * (t_in[i] + t_out[i])
+        if lo_i[g] < 0 or _before(0, ti, 0, lo_t[g]):
+            lo_t[g], lo_i[g] = ti, i
+        if hi_i[g] < 0 or not _before(0, ti, 0, hi_t[g]):
+            hi_t[g], hi_i[g] = ti, i
+    f_side = np.zeros(n_groups, np.int64)
+    l_side = np.zeros(n_groups, np.int64)
+    full = np.zeros(n_groups, np.bool_)
+    any_full = False
+    for g in range(n_groups):
+        f_side[g] = side(lo_i[g])
+        l_side[g] = f_side[g] if hi_i[g] == lo_i[g] else side(hi_i[g])
+        if f_side[g] == 0 or l_side[g] == 0:
+            full[g] = True
+            any_full = True
+    if not any_full:
+        return (f_side + l_side) // 2
+    # Crossings with a grazing end: the first and last non-grazing result, all evaluated
+    for g in range(n_groups):
+        if full[g]:
+            lo_i[g] = -1
+            hi_i[g] = -1
+            f_side[g] = 0
+            l_side[g] = 0
+    for i in range(n):
+        g = crossing[i]
+        if g < 0 or not full[g]:
+            continue
+        s = side(i)
         if s == 0:
             continue
-        g = group[r]
-        if first[g] == 0:
-            first[g] = s
-        last[g] = s
-    return (first + last) // 2
+        ti = 0.5 * (t_in[i] + t_out[i])
+        if lo_i[g] < 0 or _before(0, ti, 0, lo_t[g]):
+            f_side[g], lo_t[g], lo_i[g] = s, ti, i
+        if hi_i[g] < 0 or not _before(0, ti, 0, hi_t[g]):
+            l_side[g], hi_t[g], hi_i[g] = s, ti, i
+    return (f_side + l_side) // 2
 
 
 # ---------------------------------------------------------------------------------------
 # Step 5: winding
 
 
-@njit(**JIT)
+@njit(**_JIT)
 def _wind(ray, solid, t, kind, outside_box, n_rays):
     # Crossings sorted by (ray, solid, t).  Returns spans and inconsistency codes.
     n = ray.shape[0]
@@ -383,59 +895,26 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
         World distance beyond a patch's edge within which a polished root still counts as
         on the patch (neighbouring patches meet only to within this).
     """
-    cp_all = patches.control_points
+    cp_all = np.ascontiguousarray(patches.control_points, dtype=np.float64)
     n = len(hits)
     if n == 0:
         z = np.zeros(0)
         zi = np.zeros(0, np.int64)
         return Crossings(zi, zi, zi, z, z, z, zi, z, z, np.zeros((0, 3)))
+    o = np.ascontiguousarray(origins, dtype=np.float64)
+    d = np.ascontiguousarray(directions, dtype=np.float64)
+    h_ray = np.ascontiguousarray(hits.ray, dtype=np.int64)
+    h_patch = np.ascontiguousarray(hits.patch, dtype=np.int64)
     # Step 1: intersections within each (ray, patch)
-    order = np.lexsort((hits.t_in, hits.patch, hits.ray))
-    lab = _cluster(order, hits.ray, hits.patch, hits.u0, hits.u1, hits.v0, hits.v1,
-                   hits.t_in, hits.t_out)
-    _, inter = np.unique(lab, return_inverse=True)
-    inter_of = np.empty(n, np.int64)
-    inter_of[order] = inter
-    m = int(inter.max()) + 1
-    cnt = np.bincount(inter_of, minlength=m).astype(float)
-
-    def mean(x):
-        return np.bincount(inter_of, weights=x, minlength=m) / cnt
-
-    first = np.full(m, n, np.int64)
-    np.minimum.at(first, inter_of, np.arange(n))
-    i_ray = hits.ray[first]
-    i_patch = hits.patch[first]
-    iu, iv, it = mean(hits.u), mean(hits.v), mean(hits.t)
-    ubox = np.column_stack([np.full(m, np.inf), np.full(m, -np.inf)])
-    vbox = ubox.copy()
-    tbox = ubox.copy()
-    np.minimum.at(ubox[:, 0], inter_of, hits.u0)
-    np.maximum.at(ubox[:, 1], inter_of, hits.u1)
-    np.minimum.at(vbox[:, 0], inter_of, hits.v0)
-    np.maximum.at(vbox[:, 1], inter_of, hits.v1)
-    np.minimum.at(tbox[:, 0], inter_of, hits.t_in)
-    np.maximum.at(tbox[:, 1], inter_of, hits.t_out)
-    o = np.asarray(origins, float)
-    d = np.asarray(directions, float)
-    keep = np.ones(m, bool)
+    inter_of, first, iu, iv, it, t_lo, t_hi = _intersections(
+        h_ray, h_patch, hits.u0, hits.u1, hits.v0, hits.v1, hits.t_in, hits.t_out)
+    i_ray = h_ray[first]
+    i_patch = h_patch[first]
+    keep = np.ones(first.shape[0], bool)
     if refine:
-        iu, iv, it, conv = _refine(cp_all, i_patch, o[i_ray], d[i_ray], iu, iv, it,
-                                   tolerances.NEWTON_STEPS)
-        # A grazing ray can hit several separate runs of padded boxes near one crossing;
-        # they all polish to the same root, so the root joins their t-intervals.
-        tbox[conv, 0] = np.minimum(tbox[conv, 0], it[conv] - band)
-        tbox[conv, 1] = np.maximum(tbox[conv, 1], it[conv] + band)
-        # A polished root off the patch's domain (by more than the band) is no hit: the
-        # ray only passed through the chip's padding.  This is what lets a crack show.
-        _, Su, Sv = patch_derivatives(cp_all, np.clip(iu, 0, 1), np.clip(iv, 0, 1), i_patch)
-        with np.errstate(divide="ignore"):
-            su = band / np.linalg.norm(Su, axis=1)
-            sv = band / np.linalg.norm(Sv, axis=1)
-        off = (iu < -su) | (iu > 1 + su) | (iv < -sv) | (iv > 1 + sv)
-        keep &= ~(conv & off)
-        iu = np.clip(iu, 0.0, 1.0)
-        iv = np.clip(iv, 0.0, 1.0)
+        size = _patch_boxes(cp_all, np.zeros(cp_all.shape[0], np.int64), 1)[0]
+        _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep,
+                tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band))
     # Step 2: trimming
     face = patches.face[i_patch]
     trimmed = face >= 0
@@ -445,45 +924,66 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
         fv = pm[:, 2] + iv[trimmed] * (pm[:, 3] - pm[:, 2])
         keep[trimmed] &= np.asarray(face_contains(face[trimmed], fu, fv), bool)
     # Step 3: crossings of each (ray, solid)
-    i_solid = patches.solid[i_patch]
-    kept = np.nonzero(keep)[0]
-    korder = kept[np.lexsort((tbox[kept, 0], i_solid[kept], i_ray[kept]))]
-    g_of, n_groups = _merge(korder, i_ray, i_solid, tbox[:, 0], tbox[:, 1])
-    gid = g_of
+    i_solid = np.ascontiguousarray(patches.solid[i_patch], dtype=np.int64)
+    group, g_first, g_t, g_lo, g_hi = _crossings(keep, i_ray, i_solid, it, t_lo, t_hi)
     # Step 4: classification from the results' exact outward normals
-    res_keep = keep[inter_of]
-    r_idx = np.nonzero(res_keep)[0]
-    r_patch = hits.patch[r_idx]
-    nrm = _outward_normals(cp_all, r_patch, patches.sign[r_patch].astype(float), hits.u[r_idx],
-                           hits.v[r_idx], hits.normal[r_idx])
-    cosd = np.einsum("ij,ij->i", nrm, d[hits.ray[r_idx]])
-    side = np.where(cosd < -tolerances.GRAZING_COS, 1, np.where(cosd > tolerances.GRAZING_COS, -1, 0))
-    r_group = gid[inter_of[r_idx]]
-    rord = np.lexsort((hits.t[r_idx], r_group))
-    net = _classify(rord, r_group, side.astype(np.int64), n_groups)
+    sign = np.ascontiguousarray(patches.sign, dtype=np.float64)
+    net = _classify(cp_all, sign, h_ray, h_patch, hits.u0, hits.u1, hits.v0, hits.v1,
+                    hits.t_in, hits.t_out, np.ascontiguousarray(hits.normal, dtype=np.float64),
+                    d, group[inter_of], g_first.shape[0], tolerances.GRAZING_COS,
+                    tolerances.DEGENERATE_NORMAL_REL)
     # Summaries per crossing: mean t of its intersections, the first one's patch and (u, v)
-    gcnt = np.bincount(g_of[korder], minlength=n_groups).astype(float)
-    g_t = np.bincount(g_of[korder], weights=it[korder], minlength=n_groups) / gcnt
-    g_first = np.full(n_groups, -1, np.int64)
-    # korder is sorted by t_lo within (ray, solid): the first member of each crossing
-    starts = np.r_[True, np.diff(g_of[korder]) != 0]
-    g_first[g_of[korder][starts]] = korder[starts]
-    g_lo = np.full(n_groups, np.inf)
-    g_hi = np.full(n_groups, -np.inf)
-    np.minimum.at(g_lo, g_of[korder], tbox[korder, 0])
-    np.maximum.at(g_hi, g_of[korder], tbox[korder, 1])
     fp = i_patch[g_first]
-    gn = _outward_normals(cp_all, fp, patches.sign[fp].astype(float), iu[g_first], iv[g_first],
-                          hits.normal[first[g_first]])
-    return Crossings(ray=i_ray[g_first], solid=i_solid[g_first], patch=fp, t=g_t, t_lo=g_lo,
-                     t_hi=g_hi, kind=net, u=iu[g_first], v=iv[g_first], normal=gn)
+    gu, gv = iu[g_first], iv[g_first]
+    gn = _outward_normals(cp_all, fp, sign[fp], gu, gv,
+                          np.ascontiguousarray(hits.normal[first[g_first]], dtype=np.float64),
+                          tolerances.DEGENERATE_NORMAL_REL)
+    return Crossings(ray=hits.ray[first[g_first]], solid=patches.solid[fp],
+                     patch=hits.patch[first[g_first]], t=g_t, t_lo=g_lo, t_hi=g_hi, kind=net,
+                     u=gu, v=gv, normal=gn)
+
+
+@njit(**_JIT)
+def _patch_boxes(cp, solid, n_solids):
+    """Control-point boxes: each patch's diagonal and each solid's box.
+
+    Parameters
+    ----------
+    cp : (P, 4, 4, 3) float
+    solid : (P,) int
+    n_solids : int
+
+    Returns
+    -------
+    size : (P,) float
+        Diagonal of each patch's box (as np.linalg.norm of max - min).
+    lo, hi : (n_solids, 3) float
+    """
+    n = cp.shape[0]
+    size = np.empty(n)
+    lo = np.full((n_solids, 3), np.inf)
+    hi = np.full((n_solids, 3), -np.inf)
+    for p in range(n):
+        e = np.empty(3)
+        for c in range(3):
+            a = cp[p, 0, 0, c]
+            b = a
+            for i in range(4):
+                for j in range(4):
+                    a = _minimum(a, cp[p, i, j, c])
+                    b = _maximum(b, cp[p, i, j, c])
+            e[c] = b - a
+            lo[solid[p], c] = _minimum(lo[solid[p], c], a)
+            hi[solid[p], c] = _maximum(hi[solid[p], c], b)
+        size[p] = _norm3(e[0], e[1], e[2])
+    return size, lo, hi
 
 
 def _solid_boxes(patches: PatchSet):
-    lo = np.full((patches.n_solids, 3), np.inf)
-    hi = np.full((patches.n_solids, 3), -np.inf)
-    np.minimum.at(lo, patches.solid, patches.control_points.min(axis=(1, 2)))
-    np.maximum.at(hi, patches.solid, patches.control_points.max(axis=(1, 2)))
+    """(n_solids, 3) lo, hi: each solid's control-point box."""
+    cp = np.ascontiguousarray(patches.control_points, dtype=np.float64)
+    _, lo, hi = _patch_boxes(cp, np.ascontiguousarray(patches.solid, dtype=np.int64),
+                             patches.n_solids)
     return lo, hi
 
 
@@ -491,7 +991,7 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
     hits = all_hits(patches.control_points, o, d, cfg, bvh=bvh, threads=threads)
     cr = crossings_from_hits(hits, patches, o, d, face_contains=face_contains, refine=refine,
                              band=band)
-    order = np.lexsort((cr.t, cr.solid, cr.ray))
+    order = _lexsort3(cr.ray, cr.solid, cr.t)
     cr = Crossings(*(getattr(cr, f)[order] for f in Crossings.__dataclass_fields__))
     outside = outside_fn(cr.ray, cr.solid)
     wound = _wind(cr.ray, cr.solid, cr.t, cr.kind.astype(np.int64), outside, o.shape[0])
@@ -588,9 +1088,9 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     solid = np.concatenate([p[1] for p in parts])
     t_in = np.concatenate([p[2] for p in parts])
     t_out = np.concatenate([p[3] for p in parts])
-    order = np.lexsort((t_in, solid, ray))
+    order = _lexsort3(ray, solid, t_in)
     crs = Crossings(*(np.concatenate([getattr(c, f) for c in cparts]) for f in Crossings.__dataclass_fields__))
-    corder = np.lexsort((crs.t, crs.solid, crs.ray))
+    corder = _lexsort3(crs.ray, crs.solid, crs.t)
     crs = Crossings(*(getattr(crs, f)[corder] for f in Crossings.__dataclass_fields__))
     reason = np.array([REASONS[c] for c in b_code], dtype=object)
     return Spans(ray=ray[order], solid=solid[order], t_enter=t_in[order], t_exit=t_out[order],

@@ -251,3 +251,89 @@ def test_cad_models_random_rays_consistent(name):
     assert s.detected == 0
     assert len(np.unique(s.ray)) > 1000
     assert np.all(s.t_exit > s.t_enter)
+
+
+# ---------------------------------------------------------------------------------------
+# The compiled steps reproduce numpy's arithmetic (bench/grouping.py compares the whole
+# pipeline bit for bit with its numpy predecessor)
+
+
+def test_compiled_patch_evaluation_is_patch_derivatives_bit_for_bit():
+    from numba import njit
+    from solidray.bezier import eval_patch_at, patch_derivatives
+
+    @njit
+    def many(cp, idx, u, v, out):
+        for k in range(u.shape[0]):
+            out[k] = eval_patch_at(cp, idx[k], u[k], v[k])
+
+    rng = np.random.default_rng(10)
+    cp = rng.normal(size=(20, 4, 4, 3)) * np.exp(rng.normal(size=(20, 1, 1, 3)) * 4)
+    n = 20000
+    idx = rng.integers(0, 20, n)
+    u, v = rng.uniform(-1, 2, n), rng.uniform(-1, 2, n)
+    u[:100], v[100:200] = 0.0, 1.0
+    out = np.empty((n, 9))
+    many(cp, idx, u, v, out)
+    S, Su, Sv = patch_derivatives(cp, u, v, idx)
+    assert np.array_equal(out, np.hstack([S, Su, Sv]))
+
+
+def test_compiled_3x3_solve_matches_numpy():
+    from numba import njit
+    from solidray.grouping import _lu_solve3
+
+    @njit
+    def solve_all(J, F, x, ok):
+        for k in range(J.shape[0]):
+            a, f = J[k], F[k]
+            ok[k], x[k, 0], x[k, 1], x[k, 2] = _lu_solve3(
+                a[0, 0], a[0, 1], a[0, 2], a[1, 0], a[1, 1], a[1, 2], a[2, 0], a[2, 1],
+                a[2, 2], f[0], f[1], f[2])
+
+    rng = np.random.default_rng(11)
+    J = np.concatenate([rng.normal(size=(5000, 3, 3)) * np.exp(rng.normal(size=(5000, 3, 3))),
+                        rng.integers(-2, 3, (5000, 3, 3)).astype(float),     # ties, singular
+                        rng.normal(size=(2000, 3, 3)) * 10.0 ** rng.integers(-160, 160, (2000, 3, 1))])
+    F = rng.normal(size=(J.shape[0], 3))
+    x = np.zeros_like(F)
+    ok = np.zeros(J.shape[0], bool)
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(J)
+    expect_ok = np.isfinite(det) & (det != 0.0)
+    solve_all(J, F, x, ok)
+    assert np.array_equal(ok, expect_ok) and (~ok).sum() > 100
+    ref = np.linalg.solve(J[ok], F[ok][..., None])[..., 0]
+    # bit for bit with OpenBLAS's fused kernels (x86-64 with FMA); other LAPACKs round
+    # differently in the last bits
+    np.testing.assert_allclose(x[ok], ref, rtol=1e-9, atol=0)
+
+
+def test_compiled_reductions_and_orders_match_numpy():
+    from solidray import grouping as g
+    rng = np.random.default_rng(12)
+    a = rng.normal(size=(1000, 3)) * np.exp(rng.normal(size=(1000, 3)) * 3)
+    b = rng.normal(size=(1000, 3))
+    nrm = np.array([g._norm3(*r) for r in a])
+    dot = np.array([g._dot3(*r, *s) for r, s in zip(a, b)])
+    assert np.array_equal(nrm, np.linalg.norm(a, axis=1))
+    assert np.array_equal(dot, np.einsum("ij,ij->i", a, b))
+    vals = [0.0, -0.0, 1.0, np.nan, -np.inf]
+    for x in vals:
+        for y in vals:
+            for ours, theirs in ((g._minimum, np.minimum), (g._maximum, np.maximum)):
+                r, e = ours(x, y), float(theirs(x, y))
+                assert (np.isnan(r) and np.isnan(e)) or (r == e and np.signbit(r) == np.signbit(e))
+    # the results' order: (ray, patch, t_in) stably, NaN last, in ray order or not
+    n = 3000
+    ray = np.sort(rng.integers(0, 300, n))
+    patch = rng.integers(0, 4, n)
+    t_in = rng.integers(0, 50, n).astype(float)
+    t_in[rng.random(n) < 0.02] = np.nan
+    assert np.array_equal(g._hit_order(ray, patch, t_in), np.lexsort((t_in, patch, ray)))
+    ray = rng.permutation(ray)
+    assert np.array_equal(g._hit_order(ray, patch, t_in), np.lexsort((t_in, patch, ray)))
+    order = g._lexsort3(ray, patch, t_in)
+    assert np.array_equal(order, np.lexsort((t_in, patch, ray)))
+    s = order
+    assert np.array_equal(g._lexsort3(ray[s], patch[s], t_in[s]), np.arange(n))
