@@ -872,7 +872,7 @@ def _source_parts(source):
         ps, fc, tol = source.patches, getattr(source, "face_contains", None), float(getattr(source, "tolerance", 0.0) or 0.0)
     else:
         ps, fc, tol = PatchSet.from_patches(source), None, 0.0
-    band = max(tol, tolerances.EDGE_BAND_REL * tolerances.length_scale(ps.control_points))
+    band = max(tol, tolerances.EDGE_BAND_REL * ps.length_scale)
     return ps, fc, band
 
 
@@ -963,8 +963,8 @@ def _patch_boxes(cp, solid, n_solids):
     size = np.empty(n)
     lo = np.full((n_solids, 3), np.inf)
     hi = np.full((n_solids, 3), -np.inf)
+    e = np.empty(3)
     for p in range(n):
-        e = np.empty(3)
         for c in range(3):
             a = cp[p, 0, 0, c]
             b = a
@@ -1058,7 +1058,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     repaired = 0
     if repair and b_ray.size:
         # Re-cast the broken rays from origins moved across the direction
-        scale = tolerances.length_scale(patches.control_points)
+        scale = patches.length_scale
         todo = np.unique(b_ray)
         for attempt in range(tolerances.REPAIR_ATTEMPTS):
             if todo.size == 0:

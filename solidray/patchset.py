@@ -8,8 +8,11 @@ way its outward normal points, and trimming needs the map from the patch's own (
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+
+from . import tolerances
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,15 @@ class PatchSet:
     @property
     def n_solids(self) -> int:
         return int(self.solid.max()) + 1 if len(self) else 0
+
+    @cached_property
+    def length_scale(self) -> float:
+        """:func:`solidray.tolerances.length_scale` of the control points, computed once.
+
+        The arrays of a PatchSet are not to be changed after it is made (it is frozen), so
+        the value stays valid; every cast of a mass-property run asks for it.
+        """
+        return tolerances.length_scale(self.control_points)
 
     @classmethod
     def from_patches(cls, patches, solid=None, sign=None) -> "PatchSet":
