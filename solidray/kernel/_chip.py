@@ -20,12 +20,15 @@ import numpy as np
 from numba import njit
 
 JIT = dict(cache=True, nogil=True)
+#: The small pieces called once per pair or per node are inlined into their callers at
+#: numba's level: a call passes every array as a struct and costs more than their work.
+INLINE = dict(JIT, inline="always")
 
 # Stack entries beyond 3 D + 1 are never needed (each pop pushes at most 4 children).
 # Result rows (iu, iv, depth) and (t_in, t_out, nx, ny, nz) go to an int and a float table.
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def ray_frame(dirs, r, frame):
     """Right-handed orthonormal frame whose third row is a unit direction.
 
@@ -54,7 +57,7 @@ def ray_frame(dirs, r, frame):
     frame[2, 2] = d2
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
 
@@ -154,7 +157,7 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
     return unit, pre
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def split_grid(q, g, h):
     """Split a bicubic patch at u = v = 1/2 by adding and halving (de Casteljau).
 
@@ -211,7 +214,7 @@ def split_grid(q, g, h):
             g[c, i, 6] = d
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def quadrant_tests(g, pad_lo, pad_hi, stack_b, sp, o, d, inv, widen, boxes, tt):
     """Slab tests of the ray against the padded boxes of the four quadrants of a split grid.
 
@@ -279,7 +282,7 @@ def quadrant_tests(g, pad_lo, pad_hi, stack_b, sp, o, d, inv, widen, boxes, tt):
                     tt[k, 1] = min(tt[k, 1], hi_t)
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def slab(box, o, d, inv, widen):
     """Ray/box slab test on the half-line ``o + t d``, t >= 0.
 
@@ -317,7 +320,7 @@ def slab(box, o, d, inv, widen):
     return t0, t1
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def corner_normal(g, a, b, frame, out):
     """Normal of quadrant (a, b) from its four corner control points (paper, Extensions).
 
@@ -594,7 +597,7 @@ def grown(rows, n, cap):
     return out
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
     """The root's padded box, the ray's slab test against it, and the origin moved there.
 
@@ -648,7 +651,7 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
     return t_in, t_out, move_pad
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p, m, o, d,
              frame):
     """Choose the chip's frame for one pair, prescale the patch and put the ray in it.

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chip import JIT, chip_ray, grown, pad_table, root_entry
+from ._chip import INLINE, JIT, chip_ray, grown, pad_table, root_entry
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
                     LS_ACTIVE, LS_DEPTH, LS_IU, LS_IV, LS_ROWS, LS_SUBS, advance,
@@ -41,7 +41,7 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
                        for k in range(4)], np.int64)
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, q, p, m,
            o, d, inv, om, root, frame, pf, x):
     """Prescale pair x (as :func:`_chip.intersect_pair` and the start of ``search``).
@@ -74,7 +74,7 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     return True
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def _lane_normal(g, lane, a, b, pf, x, out):
     """:func:`_chip.corner_normal` of quadrant (a, b) of one lane of a split grid (pair x)."""
     i0 = 3 * a
@@ -111,7 +111,7 @@ def _lane_normal(g, lane, a, b, pf, x, out):
             out[k] /= nn
 
 
-@njit(**JIT)
+@njit(**INLINE)
 def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
                guard, accuracy, depth_pad, max_depth, q, p, m, o, d, inv, om, root, frame, pf,
                counts, qv, lane_pair, ls, lp):
