@@ -1,14 +1,17 @@
 """Benchmark of solidray.massprops against OCCT on every models/ part; not a test.
 
-    python bench/massprops.py [--tolerance 1e-6] [--max-rays N] [--threads T] [MODEL ...]
+    python bench/massprops.py [--tolerance 1e-6 | --tolerances 1e-4,1e-5,1e-6] [--max-rays N]
+                              [--threads T] [MODEL ...]
     python bench/massprops.py --depths [--tolerance 1e-3] [MODEL ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
 own estimates: volume / V, centre of mass / bbox diagonal, inertia (Frobenius) / largest
 principal moment.  ``ok`` says whether the errors meet the targets of issue 5 (1e-6, 1e-6,
-1e-5) and ``bound`` whether every estimate is at least the actual error.  The target of
-2 s per part is checked in the last column.
+1e-5) and ``bound`` whether every estimate is at least the actual error; ``est/err`` is
+the smallest ratio of estimate to actual error (how pessimistic the estimate is).  The
+target of 2 s per part is checked in the last column.  ``--tolerances`` runs each model
+at several tolerances (error against rays and seconds).
 
 ``--depths`` runs one tolerance at several chip depths D (refine=True) and reports time,
 rays and inconsistent rays: the measurement behind ``MASSPROPS_REFINED_DEPTH``.
@@ -48,6 +51,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
     ap.add_argument("--tolerance", type=float, default=1e-6)
+    ap.add_argument("--tolerances", default=None, help="comma-separated list (overrides)")
     ap.add_argument("--max-rays", type=int, default=None, help="ray budget per solid")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--depths", action="store_true", help="measure the chip depth instead")
@@ -69,28 +73,34 @@ def main(argv=None) -> None:
                       f"{mp.total.inconsistent_rays:6d} {mp.total.repaired_rays:6d} "
                       f"{act[0]:9.2e} {est[0]:9.2e}", flush=True)
         return
-    print(f"tolerance {args.tolerance:g}; errors relative (volume/V, centre/diag, inertia/I_max); "
-          f"targets 1e-6, 1e-6, 1e-5 and 2 s")
-    head = (f"{'model':18s} {'P':>5s} {'s':>7s} {'rays':>8s} {'cells':>6s} {'lvl':>3s} "
-            f"{'inc/rep':>7s} {'vol err':>8s} {'(est)':>8s} {'com err':>8s} {'(est)':>8s} "
-            f"{'I err':>8s} {'(est)':>8s} {'ok':>3s} {'bound':>5s} {'<=2s':>4s}")
+    tols = ([float(x) for x in args.tolerances.split(",")] if args.tolerances
+            else [args.tolerance])
+    print(f"tolerance {', '.join(f'{t:g}' for t in tols)}; errors relative (volume/V, "
+          f"centre/diag, inertia/I_max); targets 1e-6, 1e-6, 1e-5 and 2 s")
+    head = (f"{'model':18s} {'tol':>6s} {'P':>5s} {'s':>7s} {'rays':>8s} {'cells':>6s} "
+            f"{'lvl':>3s} {'inc/rep':>7s} {'vol err':>8s} {'(est)':>8s} {'com err':>8s} "
+            f"{'(est)':>8s} {'I err':>8s} {'(est)':>8s} {'est/err':>7s} {'ok':>3s} "
+            f"{'bound':>5s} {'<=2s':>4s}")
     print(head)
     print("-" * len(head))
     for name in names:
         model = load_step(ROOT / "models" / REF["models"][name]["file"])
-        t0 = time.perf_counter()
-        mp = mass_properties(model, args.tolerance, threads=args.threads, max_rays=args.max_rays)
-        sec = time.perf_counter() - t0
-        p = mp.total
-        act, est = errors(p, name, model.length_scale)
-        ok = act[0] <= 1e-6 and act[1] <= 1e-6 and act[2] <= 1e-5
-        bound = all(a <= e for a, e in zip(act, est))
-        conv = "" if p.converged else " (not converged)"
-        print(f"{name:18s} {p.patches:5d} {sec:7.2f} {p.rays:8d} {p.cells:6d} {p.max_level:3d} "
-              f"{p.inconsistent_rays:3d}/{p.repaired_rays:<3d} {act[0]:8.1e} {est[0]:8.1e} "
-              f"{act[1]:8.1e} {est[1]:8.1e} {act[2]:8.1e} {est[2]:8.1e} "
-              f"{'yes' if ok else 'no':>3s} {'yes' if bound else 'NO':>5s} "
-              f"{'yes' if sec <= 2 else 'no':>4s}{conv}", flush=True)
+        for tol in tols:
+            t0 = time.perf_counter()
+            mp = mass_properties(model, tol, threads=args.threads, max_rays=args.max_rays)
+            sec = time.perf_counter() - t0
+            p = mp.total
+            act, est = errors(p, name, model.length_scale)
+            ok = act[0] <= 1e-6 and act[1] <= 1e-6 and act[2] <= 1e-5
+            bound = all(a <= e for a, e in zip(act, est))
+            ratio = min(e / a if a > 0 else np.inf for a, e in zip(act, est))
+            conv = "" if p.converged else " (not converged)"
+            print(f"{name:18s} {tol:6.0e} {p.patches:5d} {sec:7.2f} {p.rays:8d} {p.cells:6d} "
+                  f"{p.max_level:3d} {p.inconsistent_rays:3d}/{p.repaired_rays:<3d} "
+                  f"{act[0]:8.1e} {est[0]:8.1e} {act[1]:8.1e} {est[1]:8.1e} {act[2]:8.1e} "
+                  f"{est[2]:8.1e} {ratio:7.3g} {'yes' if ok else 'no':>3s} "
+                  f"{'yes' if bound else 'NO':>5s} {'yes' if sec <= 2 else 'no':>4s}{conv}",
+                  flush=True)
 
 
 if __name__ == "__main__":

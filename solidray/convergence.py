@@ -55,7 +55,9 @@ def convergence_rows(model, tolerances=(1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4
                      solid=0, progress=None):
     """Rows of (method, setting, seconds, relative errors) for one solid of a model.
 
-    Each sequence stops after the first run that takes longer than ``max_seconds``.
+    Each sequence stops after the first run that takes longer than ``max_seconds``.  A
+    warm-up run at the coarsest tolerance comes first, untimed, so that numba's compilation
+    is not counted.
     """
     from .kernel import KernelConfig
     refs, _ = occt_reference(model, None, 1.0, [solid])
@@ -67,6 +69,10 @@ def convergence_rows(model, tolerances=(1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4
         if progress is not None:
             progress(text)
 
+    # Compile (or load from numba's cache) every kernel once, untimed: the table is about
+    # the method's run time, not about the first call's compilation
+    say("warm-up")
+    mass_properties(model, max(tolerances), solid=solid)
     for tol in tolerances:
         say(f"solidray tolerance {tol:g}")
         mp = mass_properties(model, tol, solid=solid)

@@ -20,18 +20,42 @@ global moments follow by the rotation ``R = [e1 e2 d]`` (exact linear algebra, d
 Quadrature over the projection plane
 ------------------------------------
 The chord function is smooth inside the projection of one sequence of faces, but it has
-square-root singularities at silhouettes and kinks where an edge projects, so a uniform
-grid converges like ``h^1.5``.  The plane (the projection of the solid's control-point
-box) is covered by a quadtree of cells; each cell holds a tensor Gauss-Legendre rule with
-``GAUSS_POINTS`` squared rays.  A cell is tested by evaluating its four children: its error
-estimate is ``|Q_cell - sum Q_children|`` per moment (the children's sum is the value
-used), plus a bound for any inconsistent ray in it.  Refinement is greedy and global:
-each round, the leaves whose scaled errors are largest are split until the remaining
-ones sum to half the quadrature budget; leaves whose rays (own and children's) do not all
-cross the same sequence of faces with the same entry/exit pattern are split regardless
-while larger than ``2**-STRUCTURE_LEVELS`` of the plane (this is what catches a feature
-that the coarse rays straddle by luck).  All cells of a round are cast in one batch
-through one BVH.
+square-root singularities at silhouettes (folds) and kinks where an edge projects, so a
+plain rule converges like ``h^1.5`` there.  The plane (the projection of the solid's
+control-point box) is covered by a quadtree of cells; each cell holds a tensor
+Gauss-Legendre rule with ``GAUSS_POINTS`` squared rays.  A cell is tested by evaluating
+its four children: the children's sum is the value used, and ``|Q_cell - sum
+Q_children|`` (the parent rule's error) times ``MASSPROPS_CHILD_ERROR_FACTOR`` (what the
+children's error is of it, at worst, asymptotically) is its estimate, plus a bound for
+any inconsistent ray in it.
+
+*Kink and fold models* (:func:`_singular_corrections`).  A cell whose rays fall in two
+structure groups (signatures: the faces crossed, in order, and how) is split into a
+smooth part and one singular part ``g`` fitted to its 45 rays: a kink (the groups cross
+the same number of faces, or one has an extra pair of different faces) is the difference
+of the two groups' plane models of the ray sums switched on across the line where they
+meet; a fold (one group has an extra pair of crossings of *one* face, which merge at the
+silhouette) is ``sqrt(L_+)`` times plane models, with ``L`` a plane model of the pair's
+squared length (smooth across the fold).  ``g`` is integrated exactly over the cell
+(:func:`_model_integral`), the rules integrate only ``f - g``: the value is
+``int g + R(f - g)`` for both the cell's own rule and its children's, so the difference of
+the two measures what the model leaves.  A model is used only if its line separates the
+two groups' rays exactly and every fit is well posed; its own uncertainty (its integral's
+change when its line moves by the fits' largest residual: the band no ray samples) is
+added to the estimate.  Cells the models do not fit (three groups, a thin group) are left
+to subdivision.
+
+*Hidden structure* (:func:`_hidden_structure`).  A leaf whose value rays do not see a
+structure that one of its children's corner rays, or a finer neighbour's ray on its
+boundary, sees (a hole between the rays, a silhouette clipping an empty cell) is charged
+its area times the smallest chord difference between that ray and its value rays.
+
+Refinement is greedy and global: each round, the leaves whose scaled errors are largest
+are split until the rest would be half of what the budget allows; leaves whose rays
+(own and children's) do not all cross the same sequence of faces with the same entry/exit
+pattern are split regardless while larger than ``2**-STRUCTURE_LEVELS`` of the plane
+(this is what catches a feature that the coarse rays straddle by luck).  All cells of a
+round are cast in one batch through one BVH.
 
 Tolerance
 ---------
@@ -39,8 +63,10 @@ Tolerance
 ``tolerance * V``, of the centre of mass at most ``tolerance * diag`` (the solid's box
 diagonal), of the inertia tensor (Frobenius norm, which bounds every entry and every
 principal moment) at most ``tolerance * I_max`` (the largest principal moment), V and I_max
-from the first, coarse, pass.  The quadrature gets ``QUADRATURE_SHARE`` of it; the other
-terms of the budget are measured, not allotted.
+from the first, coarse, pass.  The stopping test is on these propagated estimates (as
+reported): the quadrature, Newton and inconsistent-ray terms together get what the fit
+term (known before casting) leaves, less ``MASSPROPS_BUDGET_MARGIN``, but at least
+``MASSPROPS_QUADRATURE_FLOOR`` of the tolerance.
 
 Error budget (each reported separately, per quantity)
 -----------------------------------------------------
@@ -225,6 +251,23 @@ def _signatures(n_rays, ray, face, kind):
 
 
 @njit(cache=True, nogil=True)
+def _face_sequences(n_rays, ray, face, maxc):
+    """(n_rays, maxc) int: each ray's crossed faces in t order, padded with -1.
+
+    Crossings must be sorted by (ray, t); a ray with more than ``maxc`` crossings keeps its
+    first ``maxc`` and its count (``ncross``) tells.
+    """
+    out = np.full((n_rays, maxc), -1, np.int64)
+    cnt = np.zeros(n_rays, np.int64)
+    for k in range(ray.shape[0]):
+        r = ray[k]
+        if cnt[r] < maxc:
+            out[r, cnt[r]] = face[k]
+        cnt[r] += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, newton_rel,
                      cos_floor):
     """Per crossing: (fixed point, result size, newton) bounds on its t error.
@@ -314,6 +357,425 @@ def _bound_rows(a, b, D):
 
 
 # ---------------------------------------------------------------------------------------
+# Singularity-aware cell correction
+
+
+@njit(cache=True, nogil=True)
+def _fit_linear(x, y, v, sel, det_min):
+    """Least-squares plane ``v ~ c0 + c1 x + c2 y`` over the rows where ``sel`` is true.
+
+    ``x, y`` are normalized cell coordinates in [-1, 1].  Returns ((3,) coefficients, ok);
+    ok is False when fewer than 4 rows are selected or their spread is too thin (the
+    determinant of the normalized normal matrix below ``det_min``).
+    """
+    c = np.zeros(3)
+    m = np.zeros((3, 3))
+    r = np.zeros(3)
+    n = 0
+    for i in range(x.shape[0]):
+        if not sel[i]:
+            continue
+        n += 1
+        p1, p2 = x[i], y[i]
+        m[0, 0] += 1.0
+        m[0, 1] += p1
+        m[0, 2] += p2
+        m[1, 1] += p1 * p1
+        m[1, 2] += p1 * p2
+        m[2, 2] += p2 * p2
+        r[0] += v[i]
+        r[1] += p1 * v[i]
+        r[2] += p2 * v[i]
+    if n < 4:
+        return c, False
+    m[1, 0] = m[0, 1]
+    m[2, 0] = m[0, 2]
+    m[2, 1] = m[1, 2]
+    det = (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1])
+           - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+           + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
+    if det < det_min * n * n * n:
+        return c, False
+    # Cramer's rule
+    for k in range(3):
+        mk = m.copy()
+        for i in range(3):
+            mk[i, k] = r[i]
+        dk = (mk[0, 0] * (mk[1, 1] * mk[2, 2] - mk[1, 2] * mk[2, 1])
+              - mk[0, 1] * (mk[1, 0] * mk[2, 2] - mk[1, 2] * mk[2, 0])
+              + mk[0, 2] * (mk[1, 0] * mk[2, 1] - mk[1, 1] * mk[2, 0]))
+        c[k] = dk / det
+    return c, True
+
+
+@njit(cache=True, nogil=True)
+def _rows_add(out, w, a, b, g0, g1, g2):
+    """out (10,) += w * the ten moment integrands of ray sums (g0, g1, g2) at (a, b)."""
+    out[0] += w * g0
+    out[1] += w * a * g0
+    out[2] += w * b * g0
+    out[3] += w * g1
+    out[4] += w * a * a * g0
+    out[5] += w * b * b * g0
+    out[6] += w * g2
+    out[7] += w * a * b * g0
+    out[8] += w * a * g1
+    out[9] += w * b * g1
+
+
+@njit(cache=True, nogil=True)
+def _model_value(kind, l, c, a, b):
+    """(phi, g0, g1, g2): the singular model at (a, b): g_k = phi c_k(a, b), phi = [L > 0]
+    (kind 1, a kink) or sqrt(L_+) (kind 2, a fold), L = l0 + l1 a + l2 b."""
+    L = l[0] + l[1] * a + l[2] * b
+    if L <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    phi = 1.0 if kind == 1 else math.sqrt(L)
+    return (phi, phi * (c[0, 0] + c[0, 1] * a + c[0, 2] * b),
+            phi * (c[1, 0] + c[1, 1] * a + c[1, 2] * b),
+            phi * (c[2, 0] + c[2, 1] * a + c[2, 2] * b))
+
+
+@njit(cache=True, nogil=True)
+def _model_point(out, w, x, y, swap, c):
+    """Add one quadrature point of weight w of a cell model's plane fits ``c`` (3, 3) to
+    ``out`` (:func:`_rows_add`); (x, y) are swapped into (a, b) when ``swap``."""
+    if swap:
+        a, b = y, x
+    else:
+        a, b = x, y
+    g0 = c[0, 0] + c[0, 1] * a + c[0, 2] * b
+    g1 = c[1, 0] + c[1, 1] * a + c[1, 2] * b
+    g2 = c[2, 0] + c[2, 1] * a + c[2, 2] * b
+    _rows_add(out, w, a, b, g0, g1, g2)
+
+
+@njit(cache=True, nogil=True)
+def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
+    """out (10,) += the ten moments of the singular model over [a0, a1] x [b0, b1].
+
+    The inner integral runs along the axis with the larger |dL/d.|: a Gauss rule on the
+    part where L > 0 (a kink: the integrand is a polynomial there), or, for a fold, in
+    ``u = sqrt(L)`` (``sqrt(L) dx = 2 u^2 / L_x du``: a polynomial again).  The outer
+    integral is split where the line L = 0 leaves the cell's sides; on each piece a fold's
+    inner integral behaves like (y - y_end)^(k/2) at the ends, so each half of a piece is
+    integrated in ``y = y_end +- s v^2`` (smooth in v).  ``gx, gw``: Gauss-Legendre nodes
+    and weights on [0, 1] (8 points: exact for the kink, ~1e-12 relative for the fold).
+    """
+    swap = abs(l[2]) > abs(l[1])
+    if swap:
+        lx, ly = l[2], l[1]
+        x0, x1, y0, y1 = b0, b1, a0, a1
+    else:
+        lx, ly = l[1], l[2]
+        x0, x1, y0, y1 = a0, a1, b0, b1
+    if lx == 0.0:
+        return
+    bp = np.empty(4)
+    nb = 0
+    bp[nb] = y0
+    nb += 1
+    if ly != 0.0:
+        for xe in (x0, x1):
+            yb = -(l[0] + lx * xe) / ly
+            if y0 < yb < y1:
+                bp[nb] = yb
+                nb += 1
+    bp[nb] = y1
+    nb += 1
+    bs = np.sort(bp[:nb])
+    ng = gx.shape[0]
+    for piece in range(nb - 1):
+        ya, yb = bs[piece], bs[piece + 1]
+        if yb <= ya:
+            continue
+        ym = 0.5 * (ya + yb)
+        nhalf = 2 if kind == 2 else 1
+        for half in range(nhalf):
+            for jo in range(ng):
+                if kind == 2:
+                    v = gx[jo]
+                    if half == 0:
+                        y = ya + (ym - ya) * v * v
+                        wy = gw[jo] * 2.0 * (ym - ya) * v
+                    else:
+                        y = yb - (yb - ym) * v * v
+                        wy = gw[jo] * 2.0 * (yb - ym) * v
+                else:
+                    y = ya + (yb - ya) * gx[jo]
+                    wy = gw[jo] * (yb - ya)
+                Ly = l[0] + ly * y
+                xs_ = -Ly / lx
+                if lx > 0.0:
+                    xs, xe = max(x0, xs_), x1
+                else:
+                    xs, xe = x0, min(x1, xs_)
+                if xe <= xs:
+                    continue
+                if kind == 1:
+                    for ji in range(ng):
+                        x = xs + (xe - xs) * gx[ji]
+                        _model_point(out, wy * gw[ji] * (xe - xs), x, y, swap, c)
+                else:
+                    us = math.sqrt(max(Ly + lx * xs, 0.0))
+                    ue = math.sqrt(max(Ly + lx * xe, 0.0))
+                    for ji in range(ng):
+                        u = us + (ue - us) * gx[ji]
+                        x = (u * u - Ly) / lx
+                        _model_point(out, wy * gw[ji] * (ue - us) * 2.0 * u * u / lx, x, y,
+                                     swap, c)
+
+
+@njit(cache=True, nogil=True)
+def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min):
+    """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
+
+    A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
+    as a smooth part plus one singular part ``g``.  If A's faces are B's with two
+    consecutive crossings of *one* face inserted, the cell holds a fold (silhouette) where
+    that pair merges: with B's plane model extended into A, the pair's signed length
+    ``l`` has ``l^2`` smooth, modelled by a plane L, and ``g_k = sqrt(L_+) c_k(a, b)``
+    with ``c_k`` plane models of the pair's part of T_k over |l|.  Otherwise, if A and B
+    cross equally many faces (one face replaced by another: a projected edge) or A's are
+    B's with a pair of *different* faces inserted (a span that shrinks to an edge), the
+    chord is continuous with a kink: the plane models of A's and B's ray sums (least
+    squares) meet on the line L = 0, ``g = (T_B - T_A)(a, b) [L > 0]``.  The correction of a rule R is
+    ``int g - R(g)``, so R(f) + correction = int g + R(f - g): the rule only integrates the
+    (smoother) rest.  The models are accepted only if L separates the groups exactly (every
+    A ray on one side, every B ray on the other) and every fit is well posed; otherwise the
+    correction is 0 and the cell is left to subdivision.
+
+    Parameters
+    ----------
+    ra, rb : (m, r) float
+        Plane coordinates of the cell's rays: its own rule's ``n_parent`` first, then its
+        children's.
+    T : (m, r, 3) float
+        Ray sums.
+    sig, nc : (m, r) int
+        Structure signatures (-1: inconsistent) and crossing counts.
+    faces : (m, r, c) int
+        Faces crossed in t order, -1 padded (rays with more than c crossings: no model).
+    w : (m, r) float
+        Rule weights (the cell's own rule on the first ``n_parent``, the children's rules
+        on the rest).
+    rect : (m, 4) float
+        ``a0, a1, b0, b1`` of the cell.
+    gx, gw : (q,) float
+        Gauss-Legendre nodes and weights on [0, 1] for integrating the model.
+    det_min : float
+        Fits with a thinner spread of rays are refused (see :func:`_fit_linear`).
+
+    Returns
+    -------
+    corr_own, corr_kids : (m, 10) float
+    unc : (m, 10) float
+        The model's own uncertainty: how much its integral changes when its line L = 0
+        moves by the fits' largest residual (the band no ray samples).
+    kind : (m,) int
+        0 none, 1 kink, 2 fold.
+    """
+    m, r = ra.shape
+    corr_own = np.zeros((m, 10))
+    corr_kids = np.zeros((m, 10))
+    unc = np.zeros((m, 10))
+    kind = np.zeros(m, np.int64)
+    for k in range(m):
+        s0 = sig[k, 0]
+        s1 = s0
+        bad = False
+        three = False
+        for i in range(r):
+            if sig[k, i] == -1:
+                bad = True
+            elif sig[k, i] != s0:
+                if s1 == s0:
+                    s1 = sig[k, i]
+                elif sig[k, i] != s1:
+                    three = True
+        if bad or three or s1 == s0:
+            continue
+        # groups: A the one with more crossings (or the first)
+        ia = -1
+        ib = -1
+        for i in range(r):
+            if sig[k, i] == s0 and ia < 0:
+                ia = i
+            if sig[k, i] == s1 and ib < 0:
+                ib = i
+        dn = nc[k, ia] - nc[k, ib]
+        sa, sb = s0, s1
+        if dn < 0:
+            sa, sb = s1, s0
+            dn = -dn
+        if dn != 0 and dn != 2:
+            continue
+        if dn == 0:
+            ksel = 1
+        else:
+            # A's faces must be B's with one consecutive pair inserted
+            if sa == s0:
+                fa, fb = faces[k, ia], faces[k, ib]
+                na = nc[k, ia]
+            else:
+                fa, fb = faces[k, ib], faces[k, ia]
+                na = nc[k, ib]
+            if na > fa.shape[0]:
+                continue
+            p = 0
+            while p < na - 2 and fa[p] == fb[p]:
+                p += 1
+            match = True
+            for j in range(p + 2, na):
+                if fa[j] != fb[j - 2]:
+                    match = False
+            if not match:
+                continue
+            ksel = 2 if fa[p] == fa[p + 1] else 1
+        a0, a1, b0, b1 = rect[k, 0], rect[k, 1], rect[k, 2], rect[k, 3]
+        ac, bc = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+        ha, hb = 0.5 * (a1 - a0), 0.5 * (b1 - b0)
+        x = (ra[k] - ac) / ha
+        y = (rb[k] - bc) / hb
+        inA = sig[k] == sa
+        inB = sig[k] == sb
+        ok = True
+        cB = np.zeros((3, 3))
+        for q in range(3):
+            cq, okq = _fit_linear(x, y, T[k, :, q], inB, det_min)
+            cB[q] = cq
+            ok = ok and okq
+        if not ok:
+            continue
+        resid = np.zeros(r)
+        ln = np.zeros(3)    # L in normalized coordinates
+        cn = np.zeros((3, 3))
+        if ksel == 1:
+            cA = np.zeros((3, 3))
+            for q in range(3):
+                cq, okq = _fit_linear(x, y, T[k, :, q], inA, det_min)
+                cA[q] = cq
+                ok = ok and okq
+            if not ok:
+                continue
+            for q in range(3):
+                cn[q] = cB[q] - cA[q]
+            ln[:] = cn[0]
+            # residuals of the fits that place the line
+            for i in range(r):
+                if inA[i]:
+                    resid[i] = abs(T[k, i, 0] - (cA[0, 0] + cA[0, 1] * x[i] + cA[0, 2] * y[i]))
+                else:
+                    resid[i] = abs(T[k, i, 0] - (cB[0, 0] + cB[0, 1] * x[i] + cB[0, 2] * y[i]))
+        else:
+            d = np.zeros((r, 3))
+            for i in range(r):
+                for q in range(3):
+                    d[i, q] = T[k, i, q] - (cB[q, 0] + cB[q, 1] * x[i] + cB[q, 2] * y[i])
+            sg = 0.0
+            for i in range(r):
+                if inA[i]:
+                    sg += d[i, 0]
+            sg = 1.0 if sg > 0 else -1.0
+            l2 = np.zeros(r)
+            c1 = np.zeros(r)
+            c2 = np.zeros(r)
+            for i in range(r):
+                if inA[i]:
+                    if sg * d[i, 0] <= 0.0:
+                        ok = False
+                    l2[i] = d[i, 0] * d[i, 0]
+                    c1[i] = d[i, 1] / abs(d[i, 0]) if d[i, 0] != 0.0 else 0.0
+                    c2[i] = d[i, 2] / abs(d[i, 0]) if d[i, 0] != 0.0 else 0.0
+            if not ok:
+                continue
+            ln, ok0 = _fit_linear(x, y, l2, inA, det_min)
+            cn1, ok1 = _fit_linear(x, y, c1, inA, det_min)
+            cn2, ok2 = _fit_linear(x, y, c2, inA, det_min)
+            if not (ok0 and ok1 and ok2):
+                continue
+            cn[0, 0] = sg
+            cn[1] = cn1
+            cn[2] = cn2
+            # residuals of the plane in l^2 (plus B's fit's residual carried into l:
+            # |2 l| d)
+            rbb = 0.0
+            for i in range(r):
+                if inB[i]:
+                    rbb = max(rbb, abs(d[i, 0]))
+            for i in range(r):
+                if inA[i]:
+                    resid[i] = (abs(l2[i] - (ln[0] + ln[1] * x[i] + ln[2] * y[i]))
+                                + 2.0 * abs(d[i, 0]) * rbb)
+        # L must separate the groups: > 0 on the singular side (B for a kink, A for a fold)
+        pos = inB if ksel == 1 else inA
+        sgn = 0.0
+        for i in range(r):
+            if pos[i]:
+                sgn += ln[0] + ln[1] * x[i] + ln[2] * y[i]
+        if ksel == 1 and sgn < 0:
+            for q in range(3):
+                ln[q] = -ln[q]
+        for i in range(r):
+            Li = ln[0] + ln[1] * x[i] + ln[2] * y[i]
+            if (pos[i] and Li <= 0.0) or (not pos[i] and Li > 0.0):
+                ok = False
+        if not ok:
+            continue
+        # The line's position is set by the fits near it: its uncertainty is the largest
+        # residual among the third of the rays nearest it (for a kink, A's and B's fits
+        # each)
+        absL = np.empty(r)
+        for i in range(r):
+            absL[i] = abs(ln[0] + ln[1] * x[i] + ln[2] * y[i])
+        near = np.sort(absL)[max(r // 3, 1) - 1]
+        rA = 0.0
+        rB = 0.0
+        for i in range(r):
+            if absL[i] <= near:
+                if inA[i]:
+                    rA = max(rA, resid[i])
+                else:
+                    rB = max(rB, resid[i])
+        rho = rA + rB
+        # to absolute plane coordinates: x = (a - ac) / ha
+        l = np.empty(3)
+        l[1] = ln[1] / ha
+        l[2] = ln[2] / hb
+        l[0] = ln[0] - l[1] * ac - l[2] * bc
+        c = np.empty((3, 3))
+        for q in range(3):
+            c[q, 1] = cn[q, 1] / ha
+            c[q, 2] = cn[q, 2] / hb
+            c[q, 0] = cn[q, 0] - c[q, 1] * ac - c[q, 2] * bc
+        exact = np.zeros(10)
+        _model_integral(ksel, l, c, a0, a1, b0, b1, gx, gw, exact)
+        # where L = 0 lies is known to the fit's residual: no ray sits in that band, so
+        # no rule sees it; its effect is charged as the model's change when shifted
+        for sh in (-1.0, 1.0):
+            ls = l.copy()
+            ls[0] += sh * rho
+            alt = np.zeros(10)
+            _model_integral(ksel, ls, c, a0, a1, b0, b1, gx, gw, alt)
+            for q in range(10):
+                unc[k, q] = max(unc[k, q], abs(alt[q] - exact[q]))
+        own = exact.copy()
+        kids = exact.copy()
+        for i in range(r):
+            phi, g0, g1, g2 = _model_value(ksel, l, c, ra[k, i], rb[k, i])
+            if phi == 0.0:
+                continue
+            if i < n_parent:
+                _rows_add(own, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
+            else:
+                _rows_add(kids, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
+        corr_own[k] = own
+        corr_kids[k] = kids
+        kind[k] = ksel
+    return corr_own, corr_kids, unc, kind
+
+
+# ---------------------------------------------------------------------------------------
 # Casting one batch of rays
 
 
@@ -336,6 +798,8 @@ class _Cast:
     inconsistent: int
     repaired: int
     crossings: int
+    ncross: np.ndarray = None   # (n,) int: crossings per ray
+    faces: np.ndarray = None    # (n, MASSPROPS_MODEL_MAX_CROSSINGS) int: faces crossed, in order
 
 
 def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads):
@@ -360,7 +824,9 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads):
                          np.concatenate([p.bad for p in parts]),
                          np.concatenate([p.bounds for p in parts]),
                          sum(p.inconsistent for p in parts), sum(p.repaired for p in parts),
-                         sum(p.crossings for p in parts))
+                         sum(p.crossings for p in parts),
+                         np.concatenate([p.ncross for p in parts]),
+                         np.concatenate([p.faces for p in parts]))
         o = fr.origins(a, b)
         n = o.shape[0]
         dd = np.broadcast_to(d, o.shape)
@@ -379,7 +845,9 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads):
                                newton_rel, cos_floor)
         bounds = _ray_bounds(n, cr.ray, cr.t, err, shift)
         return _Cast(T, sig, bad, bounds, int(np.unique(s.inconsistent).size), s.repaired,
-                     len(cr))
+                     len(cr), np.bincount(cr.ray, minlength=n).astype(np.int64),
+                     _face_sequences(n, cr.ray, face_of[cr.patch],
+                                     tolerances.MASSPROPS_MODEL_MAX_CROSSINGS))
 
     return cast
 
@@ -402,6 +870,19 @@ class QuadratureResult:
     rays, cells, rounds, inconsistent, repaired : int
     converged : bool
         The quadrature estimate met its share of the tolerance.
+    max_level : int
+    leaves : tuple
+        ``(level, ci, cj, nx, ny)`` of the leaves ((k,) int each, then the base grid).
+    leaf_values, leaf_errors, leaf_signed : (k, 10) float
+        Per leaf: value, estimate, and (corrected) cell-rule minus children's-sum.
+    leaf_uniform : (k,) bool
+        Every ray of the leaf (and its children, corners) crosses the same structure.
+    modelled : tuple of int
+        (cells tested that were not uniform, kink models, fold models, hidden leaves).
+    parts : dict of str -> (10,) float
+        The quadrature estimate's parts over the leaves: 'difference' (factor x
+        |cell - children|), 'model' (kink/fold models' uncertainty), 'charge' (hidden
+        structure).
     """
 
     moments: np.ndarray
@@ -416,6 +897,10 @@ class QuadratureResult:
     leaves: tuple = ()
     leaf_values: np.ndarray = None
     leaf_errors: np.ndarray = None
+    leaf_signed: np.ndarray = None
+    leaf_uniform: np.ndarray = None
+    modelled: tuple = (0, 0, 0, 0)
+    parts: dict = None
 
 
 def _gauss(n):
@@ -424,7 +909,8 @@ def _gauss(n):
 
 
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
-                   gauss_points=GAUSS_POINTS, max_rays=None, progress=None) -> QuadratureResult:
+                   gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
+                   fixed_errors=None, singular=True) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -445,12 +931,20 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         Stop refining past this many rays (the result then says ``converged=False``).
     progress : callable, optional
         ``progress(rays, estimate / target)`` after every round.
+    fixed_errors : (10,) float, optional
+        Moment bounds of budget terms known before casting (the fit term): they count
+        against the tolerance, so the quadrature gets what they leave.
+    singular : bool
+        Correct cells that hold one kink or fold with a model of it
+        (:func:`_singular_corrections`); needs ``ncross`` from ``cast``.
 
     Returns
     -------
     QuadratureResult
     """
     n = int(gauss_points)
+    fixed = np.zeros(10) if fixed_errors is None else np.abs(np.asarray(fixed_errors, float))
+    child_factor = tolerances.MASSPROPS_CHILD_ERROR_FACTOR
     gx, gw = _gauss(n)
     px = np.repeat(gx, n)
     py = np.tile(gx, n)
@@ -472,10 +966,16 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
 
     # Cell store
     lvl_l, ci_l, cj_l = [], [], []
+    sigf_l, csig_l, Tf_l = [], [], []     # per cell: its rays' signatures (k, n*n), corners' (k, 4)
+    ray_l = []      # per evaluation: a, b, T, sig, ncross, weights (k, n*n, ...), rect (k, 4)
+    use_model = [bool(singular)]
+    gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
     Q_l, B_l, uni_l, sig_l, badb_l = [], [], [], [], []
-    counts = {"rays": 0, "inconsistent": 0, "repaired": 0}
+    counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
+              "hidden": 0}
 
     corner_sig = {}
+    corner_T = {}
     top = max_level + 1
     kmul = (max(nx, ny) << top) + 1
 
@@ -503,12 +1003,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         cb = frame.lo[1] + (new % kmul) * (span[1] / (ny * 2.0 ** top))
         res = cast(np.concatenate([a, ca]), np.concatenate([b, cb]))
         m = a.shape[0]
-        for key, sg in zip(new.tolist(), res.sig[m:].tolist()):
+        for key, sg, tr in zip(new.tolist(), res.sig[m:].tolist(), res.T[m:]):
             corner_sig[key] = sg
+            corner_T[key] = tr
         csig = np.array([corner_sig[x] for x in keys.ravel().tolist()], np.int64).reshape(k, 4)
         counts["rays"] += a.shape[0] + new.shape[0]
         counts["inconsistent"] += res.inconsistent
         counts["repaired"] += res.repaired
+        nc = getattr(res, "ncross", None)
+        fs = getattr(res, "faces", None)
+        if nc is None or fs is None:
+            use_model[0] = False    # a caster without crossing counts: no models
         res.T, res.sig, res.bad, res.bounds = (res.T[:m], res.sig[:m], res.bad[:m],
                                                res.bounds[:m])
         w = (np.outer(ha * hb, pw)).ravel()
@@ -532,7 +1037,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         B_l.append(B)
         uni_l.append(uni)
         sig_l.append(sig[:, 0].copy())
+        sigf_l.append(sig)
+        Tf_l.append(res.T.reshape(k, n * n, 3))
+        csig_l.append(csig)
         badb_l.append(B[:, 3])
+        if use_model[0]:
+            ray_l.append((a.reshape(k, n * n), b.reshape(k, n * n),
+                          res.T.reshape(k, n * n, 3), sig,
+                          np.asarray(nc[:m]).reshape(k, n * n), w.reshape(k, n * n),
+                          np.asarray(fs[:m]).reshape(k, n * n, -1),
+                          np.column_stack([frame.lo[0] + ci * ha, frame.lo[0] + (ci + 1) * ha,
+                                           frame.lo[1] + cj * hb, frame.lo[1] + (cj + 1) * hb])))
         return np.arange(start, start + k)
 
     def cat(lst):
@@ -543,7 +1058,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
     Q0 = Q_l[0].sum(axis=0)
     scale = _moment_scales(Q0, frame, volume_only)
-    target = tolerances.MASSPROPS_QUADRATURE_SHARE * tolerance
+    # What the budget terms known up front leave the quadrature (propagated like the
+    # reported estimates), but never less than the floor share
+    r_fix = _budget_ratio(Q0, fixed, frame, scale, tolerance, volume_only)
+    q_share = max(tolerances.MASSPROPS_QUADRATURE_FLOOR,
+                  (1.0 - tolerances.MASSPROPS_BUDGET_MARGIN) - r_fix)
 
     # Leaves: cell id, children ids (4,), error (10,), value (10,)
     leaf_cell = np.zeros(0, np.int64)
@@ -551,6 +1070,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaf_err = np.zeros((0, 10))
     leaf_val = np.zeros((0, 10))
     leaf_force = np.zeros(0, bool)
+    leaf_sd = np.zeros((0, 10))
+    leaf_unc = np.zeros((0, 10))
+    leaf_same = np.zeros(0, bool)
     rounds = 0
     converged = False
     deepest = 0
@@ -570,7 +1092,29 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         uni = cat(uni_l)
         sig0 = cat(sig_l)
         val = Qall[kids].sum(axis=1)
-        err = np.abs(Qall[frontier] - val)
+        Qf = Qall[frontier]
+        model_kind = np.zeros(frontier.shape[0], np.int64)
+        # |Q_cell - sum Q_children| estimates the cell rule's error; the children's sum
+        # (the value used) is charged the fraction of it that its own error is
+        # asymptotically (MASSPROPS_CHILD_ERROR_FACTOR)
+        if use_model[0]:
+            same0 = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
+                sig0[kids] == sig0[frontier][:, None], axis=1)
+            sel = np.flatnonzero(~same0)
+            if sel.size:
+                co, ck, un, model_kind[sel] = _correct(ray_l, frontier[sel], kids[sel], gq,
+                                                       gqw)
+                counts["singular"] += sel.size
+                counts["kink"] += int((model_kind == 1).sum())
+                counts["fold"] += int((model_kind == 2).sum())
+                Qf = Qf.copy()
+                Qf[sel] += co
+                val[sel] += ck
+        err = child_factor * np.abs(Qf - val)
+        unc_f = np.zeros_like(err)
+        if use_model[0] and sel.size:
+            err[sel] += un
+            unc_f[sel] = un
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
         same = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
@@ -581,34 +1125,68 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_err = np.concatenate([leaf_err, err])
         leaf_val = np.concatenate([leaf_val, val])
         leaf_force = np.concatenate([leaf_force, force])
-        # Scaled errors and the greedy choice
-        s = (leaf_err / scale).max(axis=1)
-        total = s.sum()
-        if progress is not None:
-            progress(counts["rays"], total / target if target > 0 else 0.0)
+        leaf_sd = np.concatenate([leaf_sd, Qf - val])
+        leaf_unc = np.concatenate([leaf_unc, unc_f])
+        leaf_same = np.concatenate([leaf_same, same])
+        # Structure that no value ray sees, charged (recomputed every round: neighbours'
+        # finer corner rays appear)
         lv = cat(lvl_l)[leaf_cell]
         can = lv + 2 <= max_level
+        hidden, charge = _hidden_structure(
+            leaf_cell, leaf_kids, lv, cat(ci_l), cat(cj_l), cat(sigf_l), cat(csig_l),
+            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny)
+        leaf_err_all = leaf_err + charge
+        # Scaled errors and the greedy choice
+        s = (leaf_err_all / scale).max(axis=1)
+        total = s.sum()
+        # The stopping test is on the propagated estimates (what is reported): the
+        # quadrature and inconsistent-ray terms plus the Newton term of the rays in use
+        leaf_newton = Ball[leaf_kids, 2].sum(axis=(0, 1))
+        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_newton,
+                            frame, scale, tolerance, volume_only)
+        if progress is not None:
+            progress(counts["rays"], r_q / q_share)
         split = leaf_force & can
-        if total <= target and not split.any():
+        if r_q <= q_share and not split.any():
             converged = True
             break
-        if total > target:
+        if r_q > q_share:
             rest = np.where(split, 0.0, s)
             order = np.lexsort((leaf_cell, -rest))   # largest first, ties by cell id
             cum = rest.sum() - np.cumsum(rest[order])
-            # split the largest until what remains is at most half the target
-            need = np.searchsorted(-cum, -0.5 * target, side="left") + 1
+            # split the largest until what remains is at most half of what the budget
+            # allows (the propagated ratio is about proportional to the scaled sum)
+            goal = 0.5 * total * q_share / r_q
+            need = np.searchsorted(-cum, -goal, side="left") + 1
             pick = order[:need]
             split[pick[can[pick]]] = True
         if not split.any():
             break
-        if counts["rays"] + int(split.sum()) * 4 * 4 * n * n > max_rays:
+        # ray budget: each split leaf casts its 4 children's 16 grandchildren (plus
+        # corners); past the budget only the largest (forced ones first) are split
+        # and a round at most doubles the rays cast so far (an aggressive round far from
+        # the target spends on leaves a later round would not pick)
+        allowed = min(max_rays - counts["rays"], counts["rays"]) // (4 * 4 * n * n)
+        if allowed <= 0:
             break
+        if int(split.sum()) > allowed:
+            cand = np.flatnonzero(split)
+            pri = np.where(leaf_force[cand], np.inf, s[cand])
+            keep_c = cand[np.lexsort((leaf_cell[cand], -pri))[:allowed]]
+            split[:] = False
+            split[keep_c] = True
         frontier = leaf_kids[split].ravel()
         keep = ~split
         leaf_cell, leaf_kids = leaf_cell[keep], leaf_kids[keep]
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
+        leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
     Ball = cat(B_l)
+    leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
+    counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
+    parts = {"charge": (charge.sum(axis=0) if charge.shape[0] == leaf_err.shape[0]
+                        else np.zeros(10)),
+             "model": leaf_unc.sum(axis=0),
+             "difference": child_factor * np.abs(leaf_sd).sum(axis=0)}
     order = np.argsort(leaf_cell, kind="stable")  # fixed reduction order
     moments = leaf_val[order].sum(axis=0)
     errors = {
@@ -623,7 +1201,178 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaves = (cat(lvl_l)[lc], cat(ci_l)[lc], cat(cj_l)[lc], nx, ny)
     return QuadratureResult(moments, errors, counts["rays"], leaf_cell.shape[0], rounds,
                             counts["inconsistent"], counts["repaired"], converged, deepest,
-                            leaves, leaf_val[order], leaf_err[order])
+                            leaves, leaf_val[order], leaf_err[order], leaf_sd[order],
+                            leaf_same[order],
+                            (counts["singular"], counts["kink"], counts["fold"],
+                             counts["hidden"]), parts)
+
+
+def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
+                      kmul, frame, span, nx, ny):
+    """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
+    the leaf's boundary or at a child's corner sees, and a charge for it.
+
+    The quadrature cannot see a feature none of its rays cross, so such a leaf's estimate
+    says nothing about it: a hole that only a corner ray, or only a finer neighbour's ray
+    on the shared edge, passes through; a silhouette that clips a cell between its rays.
+    The leaf is charged ``MASSPROPS_HIDDEN_AREA_SHARE`` of its area (the most a convex
+    region free of value rays covers) times, per ray sum T_k, the smallest difference
+    between such a probe ray's T_k and any value ray's (what the unseen structure changes
+    the chord by, at least there), with the moment weights at the cell's largest |a|, |b|;
+    the greedy refinement then splits it if that matters.
+
+    Parameters
+    ----------
+    cells : (m,) int
+        The leaves' cell ids; ``kids`` (m, 4) their children's.
+    lvl : (m,) int
+        The leaves' levels; ``ci, cj`` (all cells,) grid indices by cell id.
+    sigf : (cells, r) int
+        Every cell's Gauss-ray signatures, ``Tf`` (cells, r, 3) their ray sums, ``csig``
+        (cells, 4) the corners' signatures.
+    corner_sig, corner_T : dict
+        Every corner ray cast so far (signature, ray sums (3,)), by its key on the finest
+        grid.
+    top, kmul : int
+        The finest grid's level and the key multiplier (key = gi * kmul + gj).
+    frame, span, nx, ny
+        The plane and its base grid.
+
+    Returns
+    -------
+    hidden : (m,) bool
+    charge : (m, 10) float
+    """
+    m = cells.shape[0]
+    charge = np.zeros((m, 10))
+    hidden = np.zeros(m, bool)
+    if m == 0:
+        return hidden, charge
+    ha = span[0] / (nx * 2.0 ** lvl)
+    hb = span[1] / (ny * 2.0 ** lvl)
+    a0 = frame.lo[0] + ci[cells] * ha
+    b0 = frame.lo[1] + cj[cells] * hb
+    amax = np.maximum(np.abs(a0), np.abs(a0 + ha))
+    bmax = np.maximum(np.abs(b0), np.abs(b0 + hb))
+    dT = np.zeros((m, 3))
+    blk = 2048
+    for st in range(0, m, blk):
+        sl = slice(st, min(m, st + blk))
+        kk = kids[sl]
+        k = kk.shape[0]
+        vals = sigf[kk].reshape(k, -1)                          # (k, 4 r)
+        vT = Tf[kk].reshape(k, -1, 3)
+        probes = csig[kk].reshape(k, -1)                         # (k, 16)
+        seen = (probes[:, :, None] == vals[:, None, :]).any(axis=2)
+        hid = ~seen.all(axis=1)
+        if hid.any():
+            ii = np.flatnonzero(hid)
+            # the children's corner keys, as evaluate made them
+            L = lvl[sl][ii] + 1
+            sh = (top - L)[:, None, None]
+            kci = ci[kk[ii]][:, :, None]
+            kcj = cj[kk[ii]][:, :, None]
+            gi = (kci + np.array([0, 1, 0, 1])[None, None]) << sh
+            gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
+            keys = (gi * kmul + gj).reshape(ii.size, -1)
+            pT = np.array([corner_T[x] for x in keys.ravel().tolist()]).reshape(ii.size, -1, 3)
+            diff = np.abs(pT[:, :, None, :] - vT[ii][:, None, :, :]).min(axis=2)  # (i, 16, 3)
+            diff[seen[ii]] = 0.0
+            dT[st + ii] = diff.max(axis=1)
+            hidden[st + ii] = True
+    # boundary rays of value-uniform leaves
+    vals0 = sigf[kids[:, 0], 0]
+    allv = sigf[kids].reshape(m, -1)
+    vuni = np.all(allv == vals0[:, None], axis=1) & ~hidden
+    idx = np.flatnonzero(vuni)
+    if idx.size and corner_sig:
+        keys = np.fromiter(corner_sig.keys(), np.int64, len(corner_sig))
+        sg = np.fromiter(corner_sig.values(), np.int64, len(corner_sig))
+        gi, gj = keys // kmul, keys % kmul
+        bad = np.zeros(idx.size, bool)
+        sh = (top - lvl[idx]).astype(np.int64)
+        i0, j0 = ci[cells[idx]] << sh, cj[cells[idx]] << sh
+        i1, j1 = (ci[cells[idx]] + 1) << sh, (cj[cells[idx]] + 1) << sh
+        want = vals0[idx]
+        ranges = []
+        for major, minor, is_i in ((gi, gj, True), (gj, gi, False)):
+            kk = major * kmul + minor
+            o = np.argsort(kk, kind="stable")
+            ks, ss = kk[o], sg[o]
+            chg = np.concatenate([[0], np.cumsum(ss[1:] != ss[:-1])])
+            edges = ((i0, j0, j1), (i1, j0, j1)) if is_i else ((j0, i0, i1), (j1, i0, i1))
+            for fix, lo, hi in edges:
+                left = np.searchsorted(ks, fix * kmul + lo, side="left")
+                right = np.searchsorted(ks, fix * kmul + hi, side="right")
+                has = right > left
+                ll = np.minimum(left, ks.size - 1)
+                rr = np.maximum(right - 1, 0)
+                differ = has & ((chg[rr] - chg[ll] != 0) | (ss[ll] != want))
+                bad |= differ
+                ranges.append((ks, ss, o, left, right, differ, is_i))
+        for q in np.flatnonzero(bad):
+            leaf = idx[q]
+            vT = Tf[kids[leaf]].reshape(-1, 3)
+            worst = np.zeros(3)
+            for ks, ss, o, left, right, differ, is_i in ranges:
+                if not differ[q]:
+                    continue
+                for p in range(left[q], right[q]):
+                    if ss[p] != want[q]:
+                        kk = ks[p]
+                        key = kk if is_i else (kk % kmul) * kmul + kk // kmul
+                        worst = np.maximum(worst, np.abs(corner_T[int(key)] - vT).min(axis=0))
+            dT[leaf] = worst
+            hidden[leaf] = True
+    if hidden.any():
+        area = ha * hb * tolerances.MASSPROPS_HIDDEN_AREA_SHARE
+        charge[hidden] = _bound_rows(amax[hidden], bmax[hidden], dT[hidden]) * area[hidden, None]
+    return hidden, charge
+
+
+def _correct(ray_l, cells, kids, gx, gw):
+    """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
+    children ``kids`` (m, 4), from the per-ray data stored by ``evaluate``."""
+    sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
+
+    def gather(idx, j):
+        blk = np.searchsorted(sizes, idx, side="right") - 1
+        out = None
+        for bi in np.unique(blk):
+            sel = blk == bi
+            arr = ray_l[bi][j][idx[sel] - sizes[bi]]
+            if out is None:
+                out = np.empty((idx.shape[0],) + arr.shape[1:], arr.dtype)
+            out[sel] = arr
+        return out
+
+    m = cells.shape[0]
+    parts = []
+    for j in range(7):
+        own = gather(cells, j)
+        kk = gather(kids.ravel(), j)
+        kk = kk.reshape((m, 4 * kk.shape[1]) + kk.shape[2:])
+        parts.append(np.ascontiguousarray(np.concatenate([own, kk], axis=1)))
+    ra, rb, T, sig, nc, w, fs = parts
+    rect = np.ascontiguousarray(gather(cells, 7))
+    npar = ray_l[0][0].shape[1]
+    return _singular_corrections(ra, rb, T, sig.astype(np.int64), nc.astype(np.int64),
+                                 fs.astype(np.int64), w, rect, npar, gx, gw,
+                                 tolerances.MASSPROPS_MODEL_DET_MIN)
+
+
+def _budget_ratio(Q, dm, frame: RayFrame, scale, tolerance, volume_only) -> float:
+    """The largest of (volume, centre, inertia) propagated error bound over its tolerance.
+
+    ``Q`` (10,) moments, ``dm`` (10,) their absolute error bounds, ``scale`` from
+    :func:`_moment_scales` (V at 0, the largest principal moment at 4).
+    """
+    e = moments_to_properties(Q, frame, 1.0, dm)
+    r = e["volume_err"] / (tolerance * scale[0])
+    if not volume_only:
+        r = max(r, e["com_err"] / (tolerance * frame.diag),
+                e["inertia_err"] / (tolerance * scale[4]))
+    return float(r)
 
 
 def _moment_scales(Q, frame: RayFrame, volume_only: bool) -> np.ndarray:
@@ -686,7 +1435,8 @@ def moments_to_properties(m, frame: RayFrame, density=1.0, dm=None):
         ay = np.abs(y)
         dC = dM2 + dV * np.outer(ay, ay) + abs(V) * (np.outer(dy, ay) + np.outer(ay, dy)
                                                        + np.outer(dy, dy))
-        dI = np.trace(dC) * np.eye(3) + dC
+        # I = tr(C) E - C entry by entry: |dI_ii| <= sum_{j != i} dC_jj, |dI_ij| <= dC_ij
+        dI = np.diag(np.trace(dC) - np.diag(dC)) + dC - np.diag(np.diag(dC))
         out.update(volume_err=float(dV), com_err=float(np.linalg.norm(dy)),
                    inertia_err=float(density * np.linalg.norm(dI)))
     return out
@@ -982,10 +1732,11 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
             def prog(rays, ratio, k=k, name=name):
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
+        fit = _face_fit_bounds(ps, fit_of, frame)
         q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
-                           progress=prog)
+                           progress=prog, fixed_errors=fit)
         errors = dict(q.errors)
-        errors["fit"] = _face_fit_bounds(ps, fit_of, frame)
+        errors["fit"] = fit
         if not q.converged:
             warnings.append(f"{name}: the quadrature stopped at {q.rays} rays before its error "
                             f"estimate met the tolerance")
@@ -993,6 +1744,15 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
                             converged=q.converged, cells=q.cells, max_level=q.max_level)
+        ee = res.error_estimate
+        over = [k for k, ref in (("volume", abs(res.volume)), ("center_of_mass", frame.diag),
+                                 ("inertia", float(np.max(np.abs(res.principal_moments)))))
+                if not (volume_only and k != "volume") and ee[k] > tolerance * ref]
+        if q.converged and over:
+            warnings.append(f"{name}: the error estimate of {', '.join(over)} exceeds the "
+                            f"tolerance (the fit term alone is "
+                            f"{ee['terms']['fit']['volume'] / abs(res.volume):.2g} of the "
+                            f"volume: import with a finer fit tolerance)")
         results.append(res)
         all_m.append((q.moments, errors, frame))
     total = _total(results, all_m, density, refine)

@@ -132,11 +132,30 @@ EDGE_BAND_REL = 1e-12
 
 # --- mass properties (solidray.massprops) ---------------------------------------------
 
-#: Share of the requested mass-property tolerance given to the quadrature over the ray
-#: grid.  The other budget terms (Newton residuals, fit, inconsistent rays) are measured,
-#: not allotted; half leaves them room without making the quadrature much dearer (its
-#: cost grows like tolerance**-(2/3) at silhouettes).
-MASSPROPS_QUADRATURE_SHARE = 0.5
+#: What the quadrature over the ray grid may use of the requested tolerance is what the
+#: budget terms known before casting (the fit term, propagated to volume, centre and
+#: inertia like the reported estimate) leave, less this margin for the terms measured
+#: while casting that are small by construction (Newton residuals ~1e-9 relative; they
+#: and the inconsistent-ray charges are inside the stopping test anyway) and for the
+#: first-order propagation (a sum of bounds is propagated as at most the sum of the
+#: propagated bounds).
+MASSPROPS_BUDGET_MARGIN = 0.1
+
+#: ...but never less than this share of the tolerance: a part whose fit term alone nearly
+#: uses the tolerance (torus: 0.96 of 1e-6) would otherwise refine without end.  Its
+#: total estimate then exceeds the tolerance, and mass_properties warns.
+MASSPROPS_QUADRATURE_FLOOR = 0.25
+
+#: A leaf's value is the sum of its four children's rules, and |Q_cell - sum Q_children|
+#: measures the *parent's* error.  With the children's error r times the parent's, the
+#: children's is r / (1 - r) of the measured difference.  r is set by the worst
+#: singularity a cell can hold with the ray direction generic (no face parallel to it, so
+#: the chord is continuous): a fold (silhouette, chord ~ sqrt(distance)) in 2 of the 4
+#: children, r = 2 * 2**-2.5 = 0.354, r / (1 - r) = 0.547.  A kink (projected edge) has
+#: r = 1/4 and smooth cells r = 1/64, so they are overcharged.  Measured against OCCT
+#: (bench/massprops.py, tolerances 1e-3..1e-5, 16 models) the estimates stay 5-50x above
+#: the actual errors with this factor.
+MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
 #: The projection rectangle is the control points' projection widened by this fraction of
 #: the diagonal, so that no ray runs exactly along the box's edge.
@@ -187,3 +206,26 @@ MASSPROPS_MIN_VOLUME_REL = 1e-12
 #: Rays per call of the span finder: bounds the memory of the chip's result lists (a ray
 #: grazing a silhouette at depth 21 returns thousands of results).
 MASSPROPS_CAST_BLOCK = 8192
+
+#: Gauss-Legendre points per direction when integrating a cell's kink or fold model (no
+#: rays: the model is a formula).  8 points integrate the kink model's polynomial pieces
+#: exactly and the fold's, after the square-root substitutions, to ~1e-12 relative.
+MASSPROPS_MODEL_GAUSS = 8
+
+#: A cell's kink/fold model is refused (the cell is left to subdivision) when the rays a
+#: plane is fitted to are too thinly spread: the determinant of their normal matrix in
+#: cell coordinates [-1, 1]^2, per ray cubed, below this.  Rays evenly over the cell give
+#: ~0.1; rays on one row or column give 0.
+MASSPROPS_MODEL_DET_MIN = 1e-4
+
+#: Crossings per ray kept for the kink/fold models' face comparison (a work limit, not a
+#: tolerance): a cell with a ray that crosses more faces is left to subdivision.
+MASSPROPS_MODEL_MAX_CROSSINGS = 16
+
+#: A leaf whose value rays miss a structure that a corner or boundary ray sees is charged
+#: this share of its area times the chord difference.  The value rays of a leaf are its
+#: children's 3 x 3 Gauss points (at 0.113, 0.5, 0.887 of each child): a convex region
+#: that holds none of them lies in one of the gaps between Gauss rows, 0.225 of a child
+#: wide and the leaf long, i.e. at most ~0.11 of the leaf; 1/8 covers it.  (A non-convex
+#: hidden structure, e.g. a thin curved slot between the rays, can exceed it.)
+MASSPROPS_HIDDEN_AREA_SHARE = 0.125

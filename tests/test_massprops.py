@@ -2,9 +2,10 @@
 solids against the divergence theorem (written here, independent of solidray), STEP models
 against OCCT, the error estimate against the actual error, determinism, and the CLI.
 
-Budget: the default tolerance 1e-6 is far beyond what this implementation reaches in test
-time (see the xfail reasons, measured with ``python bench/massprops.py``); the model
-comparisons run at a coarse tolerance where the estimate must still bound the error.
+Budget: at the default tolerance 1e-6 the models whose runs take ~10 s are compared with
+OCCT here (the others are recorded in the xfail reasons, measured with ``python
+bench/massprops.py``); the other model comparisons run at a coarse tolerance where the
+estimate must still bound the error.
 """
 from __future__ import annotations
 
@@ -103,19 +104,27 @@ def sphere_caster(frame, center, r):
         t1 = -bq + s + frame.t_start
         L = np.where(hit, t1 - t0, 0.0)
         T = np.column_stack([L, 0.5 * L * (t0 + t1), L * (t0 * t0 + t0 * t1 + t1 * t1) / 3])
+        faces = np.full((a.shape[0], 16), -1, np.int64)
+        faces[hit, :2] = 0      # one face, entered and left
         return SimpleNamespace(T=T, sig=hit.astype(np.int64), bad=np.zeros(a.shape[0], bool),
-                               bounds=np.zeros((a.shape[0], 3, 3)), inconsistent=0, repaired=0)
+                               bounds=np.zeros((a.shape[0], 3, 3)), inconsistent=0, repaired=0,
+                               ncross=2 * hit.astype(np.int64), faces=faces)
 
     return cast
 
 
-@pytest.mark.parametrize("tol", [1e-2, 1e-3])
-def test_quadrature_sphere_chords(tol):
+def _sphere_frame():
+    """A sphere (centre, radius) and the ray frame of its box."""
     c = np.array([3.0, -2.0, 1.0])
     r = 2.0
     corners = np.array([[c[0] + sx * r, c[1] + sy * r, c[2] + sz * r]
                         for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    fr = ray_frame(corners)
+    return c, r, ray_frame(corners)
+
+
+@pytest.mark.parametrize("tol", [1e-2, 1e-3])
+def test_quadrature_sphere_chords(tol):
+    c, r, fr = _sphere_frame()
     q = integrate_rays(sphere_caster(fr, c, r), fr, tol)
     V = 4 / 3 * math.pi * r ** 3
     # moments in the ray frame about the frame centre (= c): first vanish, second V r^2 / 5
@@ -128,6 +137,51 @@ def test_quadrature_sphere_chords(tol):
     assert err[0] <= est[0] and err[0] <= tol * V
     assert np.all(err[4:7] <= est[4:7])
     assert np.all(err[1:4] <= tol * V * fr.diag)
+
+
+@pytest.mark.parametrize("singular", [False, True])
+def test_quadrature_sphere_fine(singular):
+    # 1e-5: the silhouette clips empty cells between their corner rays (found only by the
+    # hidden-structure test), and the fold model's own uncertainty must be charged
+    c, r, fr = _sphere_frame()
+    q = integrate_rays(sphere_caster(fr, c, r), fr, 1e-5, singular=singular,
+                       max_rays=2_000_000)
+    V = 4 / 3 * math.pi * r ** 3
+    exact = np.zeros(10)
+    exact[0] = V
+    exact[4:7] = V * r * r / 5
+    assert q.converged
+    err = np.abs(q.moments - exact)
+    est = q.errors["quadrature"]
+    assert np.all(err[[0, 4, 5, 6]] <= est[[0, 4, 5, 6]])
+    assert err[0] <= 1e-5 * V
+    if singular:
+        assert q.modelled[2] > 0           # fold models were used
+
+
+@pytest.mark.parametrize("kind", [1, 2])
+def test_model_integral_against_brute_force(kind):
+    from solidray.massprops import _gauss, _model_integral, _model_value
+    l = np.array([0.3, 0.9, -0.55])          # L = 0.3 + 0.9 a - 0.55 b
+    c = np.array([[1.0, 0.2, -0.1], [0.5, -0.3, 0.7], [2.0, 0.1, 0.4]])
+    a0, a1, b0, b1 = -0.7, 0.4, -0.2, 0.9
+    gx, gw = _gauss(8)
+    out = np.zeros(10)
+    _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out)
+    # brute force: midpoint rule on a fine grid (the line cuts it: ~1e-6 relative)
+    m = 2000
+    a = a0 + (np.arange(m) + 0.5) / m * (a1 - a0)
+    b = b0 + (np.arange(m) + 0.5) / m * (b1 - b0)
+    A, B = np.meshgrid(a, b, indexing="ij")
+    L = l[0] + l[1] * A + l[2] * B
+    phi = np.where(L > 0, 1.0 if kind == 1 else np.sqrt(np.maximum(L, 0)), 0.0)
+    g = [phi * (c[k, 0] + c[k, 1] * A + c[k, 2] * B) for k in range(3)]
+    rows = [g[0], A * g[0], B * g[0], g[1], A * A * g[0], B * B * g[0], g[2], A * B * g[0],
+            A * g[1], B * g[1]]
+    da = (a1 - a0) * (b1 - b0) / m / m
+    ref = np.array([x.sum() * da for x in rows])
+    assert np.allclose(out, ref, rtol=2e-5, atol=2e-6)
+    assert _model_value(kind, l, c, 0.0, 0.0)[0] == (1.0 if kind == 1 else math.sqrt(0.3))
 
 
 def test_direction_is_generic():
@@ -241,18 +295,40 @@ def test_model_coarse_against_occt(name):
                 assert e2[k] <= est2[k], (name, i, k)
 
 
-# Measured with `python bench/massprops.py --tolerance 1e-6 --max-rays 150000` (2-core
-# machine, shared): no model's estimate reaches 1e-6 within 150k rays per solid; the
-# quadtree converges like rays^-1.3 along silhouettes and edges, so 1e-6 needs millions of
-# rays per model (minutes each).  Not loosened: recorded as expected failures, not run.
-_MEASURED = ("measured at tolerance 1e-6 capped at 150k rays/solid, 3-34 s per model: "
-             "volume error 3e-7..3.3e-5 (plate_many_holes 3.3e-5, torus 2.4e-5, vase 1.1e-5), "
-             "estimates 2e-6..1.6e-3, none converged; meets all three targets only on "
-             "assembly_two, box_with_holes, bspline_block, cone, cylinder")
+# Default tolerance 1e-6, default ray budget (300k rays per solid).  Measured with
+# `python bench/massprops.py --tolerances 1e-4,1e-6` (2-core machine, shared): no
+# model's estimate reaches 1e-6 within the budget except cone, but the actual errors meet
+# the targets on 14 of the 16 models (vase against its corrected reference: see
+# models/make_models.py PLAIN_GAUSS), and every estimate bounds its error.  The models
+# that do so in ~15 s run here; the others are recorded.
+DEFAULT_FAST = ["bspline_block", "cone", "far_from_origin", "filleted_bracket", "huge_sphere",
+                "nurbs_sphere", "shelled_box", "sphere", "torus", "vase"]
+_MEASURED = {
+    "assembly_two": "meets the targets (volume 6.1e-8, inertia 1.7e-7) but takes ~70 s (2 solids)",
+    "box_with_holes": "meets the targets (volume 9.5e-8, estimate 5.4e-6) in ~17 s",
+    "cylinder": "meets the targets (volume 2.1e-7, estimate 6.2e-6) in ~40 s",
+    "tiny_part": "meets the targets (volume 2.8e-7, estimate 8.3e-6) in ~27 s",
+    "loft": "inertia error 3.5e-5 (> 1e-5) against reference.json whatever the rays; the "
+            "reference is what is off: trimesh on OCCT's tessellations at 1e-3, 3e-4, 1e-4 mm "
+            "converges to solidray's values (Ixx 4863930, 4863975, 4863994; solidray 4863997; "
+            "reference 4864114; Izz 2607987, 2608037, 2608056; solidray 2608062, reference "
+            "2608192), and OCCT's plain Gauss variant is further off (volume 3.7e-4)",
+    "plate_many_holes": "volume error 2.4e-6 at 304k rays, estimate 7.0e-5 (not converged)",
+}
 
 
-@pytest.mark.xfail(run=False, strict=True, reason=_MEASURED)
-@pytest.mark.parametrize("name", sorted(REF["models"]))
+def _default_params():
+    out = []
+    for name in sorted(REF["models"]):
+        if name in DEFAULT_FAST:
+            out.append(name)
+        else:
+            out.append(pytest.param(name, marks=pytest.mark.xfail(
+                run=False, strict=True, reason=_MEASURED.get(name, "not measured"))))
+    return out
+
+
+@pytest.mark.parametrize("name", _default_params())
 def test_model_default_tolerance_against_occt(name):
     model = load_step(MODELS / REF["models"][name]["file"])
     mp = mass_properties(model)
