@@ -131,17 +131,28 @@ def _all_analytic(solid) -> bool:
     return True
 
 
-def occt_props(solids) -> dict:
+#: Freeform models whose reference is OCCT's plain Gauss variant, because the adaptive Eps
+#: variant is measurably wrong on them (checked against symmetry and independent methods).
+PLAIN_GAUSS = {
+    "vase": "the adaptive Eps variant breaks the vase's rotational symmetry about z "
+            "(Ixx - Iyy = 2.7e-4 of Ixx, x of the centre 1.8e-5 mm; Eps=1e-8 gives 1.7e-2); "
+            "the plain Gauss rule keeps Ixx = Iyy and x = 0 exactly, its volume equals the "
+            "adaptive one to 1e-13, and its inertia agrees with trimesh on OCCT's 1e-3 mm "
+            "tessellation (extrapolated) and with solidray at tolerance 1e-5 to 3e-7",
+}
+
+
+def occt_props(solids, name=None) -> dict:
     """OCCT mass properties of one or several solids (summed in one framework).
 
     Solids bounded only by planes and quadrics/tori use the plain Gauss variant (exact for
     them: it matches the closed forms to ~1e-14); any freeform face switches to the adaptive
-    Eps variant."""
+    Eps variant, except for the models of :data:`PLAIN_GAUSS`."""
     solids = list(solids)
     centre = _reference_point(solids)
     shift = gp_Trsf()
     shift.SetTranslation(gp_Vec(-centre.X(), -centre.Y(), -centre.Z()))
-    adaptive = not all(_all_analytic(s) for s in solids)
+    adaptive = not all(_all_analytic(s) for s in solids) and name not in PLAIN_GAUSS
     total, err = GProp_GProps(), None
     for s in solids:
         props = GProp_GProps()
@@ -163,6 +174,9 @@ def occt_props(solids) -> dict:
         out.update(method=f"BRepGProp.VolumeProperties_s(S, props, Eps={OCCT_EPS:g}, "
                           "OnlyClosed=True) (adaptive Gauss), S moved to its bbox centre",
                    eps=OCCT_EPS, reported_error=err)
+    elif name in PLAIN_GAUSS:
+        out.update(method="BRepGProp.VolumeProperties_s(S, props, OnlyClosed=True) "
+                          "(Gauss), S moved to its bbox centre: " + PLAIN_GAUSS[name], eps=None)
     else:
         out.update(method="BRepGProp.VolumeProperties_s(S, props, OnlyClosed=True) "
                           "(Gauss; all faces analytic), S moved to its bbox centre", eps=None)
@@ -455,8 +469,8 @@ def main() -> None:
     for name, write, analytic, unit, desc in models():
         path = write()
         solids = read_solids(path)
-        per = [occt_props([s]) for s in solids]
-        tot = occt_props(solids)
+        per = [occt_props([s], name) for s in solids]
+        tot = occt_props(solids, name)
         tot["method"] += ", all solids in one framework"
         entry = {
             "file": path.name, "file_unit": unit, "description": desc,
