@@ -527,6 +527,19 @@ def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
 
 
 @njit(cache=True, nogil=True)
+def _fit_planes(x, y, T, k, sel, det_min):
+    """Plane fits (:func:`_fit_linear`) of cell k's three ray sums ``T[k, :, q]`` over the
+    rays ``sel``: coefficients (3, 3) and whether all three are well posed."""
+    c = np.zeros((3, 3))
+    ok = True
+    for q in range(3):
+        cq, okq = _fit_linear(x, y, T[k, :, q], sel, det_min)
+        c[q] = cq
+        ok = ok and okq
+    return c, ok
+
+
+@njit(cache=True, nogil=True)
 def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min):
     """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
 
@@ -639,23 +652,14 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         y = (rb[k] - bc) / hb
         inA = sig[k] == sa
         inB = sig[k] == sb
-        ok = True
-        cB = np.zeros((3, 3))
-        for q in range(3):
-            cq, okq = _fit_linear(x, y, T[k, :, q], inB, det_min)
-            cB[q] = cq
-            ok = ok and okq
+        cB, ok = _fit_planes(x, y, T, k, inB, det_min)
         if not ok:
             continue
         resid = np.zeros(r)
         ln = np.zeros(3)    # L in normalized coordinates
         cn = np.zeros((3, 3))
         if ksel == 1:
-            cA = np.zeros((3, 3))
-            for q in range(3):
-                cq, okq = _fit_linear(x, y, T[k, :, q], inA, det_min)
-                cA[q] = cq
-                ok = ok and okq
+            cA, ok = _fit_planes(x, y, T, k, inA, det_min)
             if not ok:
                 continue
             for q in range(3):

@@ -114,23 +114,25 @@ def sphere_caster(frame, center, r):
 
 
 def _sphere_frame():
-    """A sphere (centre, radius) and the ray frame of its box."""
+    """A sphere (centre, radius), the ray frame of its box, its volume and exact moments.
+
+    The moments are in the ray frame about the frame centre (= the sphere's centre): the
+    first vanish, the second are V r^2 / 5."""
     c = np.array([3.0, -2.0, 1.0])
     r = 2.0
     corners = np.array([[c[0] + sx * r, c[1] + sy * r, c[2] + sz * r]
                         for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    return c, r, ray_frame(corners)
+    V = 4 / 3 * math.pi * r ** 3
+    exact = np.zeros(10)
+    exact[0] = V
+    exact[4:7] = V * r * r / 5
+    return c, r, ray_frame(corners), V, exact
 
 
 @pytest.mark.parametrize("tol", [1e-2, 1e-3])
 def test_quadrature_sphere_chords(tol):
-    c, r, fr = _sphere_frame()
+    c, r, fr, V, exact = _sphere_frame()
     q = integrate_rays(sphere_caster(fr, c, r), fr, tol)
-    V = 4 / 3 * math.pi * r ** 3
-    # moments in the ray frame about the frame centre (= c): first vanish, second V r^2 / 5
-    exact = np.zeros(10)
-    exact[0] = V
-    exact[4:7] = V * r * r / 5
     assert q.converged
     err = np.abs(q.moments - exact)
     est = q.errors["quadrature"]
@@ -143,13 +145,9 @@ def test_quadrature_sphere_chords(tol):
 def test_quadrature_sphere_fine(singular):
     # 1e-5: the silhouette clips empty cells between their corner rays (found only by the
     # hidden-structure test), and the fold model's own uncertainty must be charged
-    c, r, fr = _sphere_frame()
+    c, r, fr, V, exact = _sphere_frame()
     q = integrate_rays(sphere_caster(fr, c, r), fr, 1e-5, singular=singular,
                        max_rays=2_000_000)
-    V = 4 / 3 * math.pi * r ** 3
-    exact = np.zeros(10)
-    exact[0] = V
-    exact[4:7] = V * r * r / 5
     assert q.converged
     err = np.abs(q.moments - exact)
     est = q.errors["quadrature"]
