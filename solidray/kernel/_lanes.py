@@ -74,6 +74,14 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     return True
 
 
+@njit(**JIT)
+def _grown_stack(st, cap):
+    """The lanes' stacks ``st (W, S, k)`` with room for ``cap`` entries each."""
+    out = np.empty((st.shape[0], cap, st.shape[2]), st.dtype)
+    out[:, :st.shape[1]] = st
+    return out
+
+
 @njit(**INLINE)
 def _lane_normal(g, lane, a, b, pf, x, out):
     """:func:`_chip.corner_normal` of quadrant (a, b) of one lane of a split grid (pair x)."""
@@ -220,7 +228,9 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     sel = np.full(W, -1, np.int64)
     lane_pair = np.full(W, -1, np.int64)
     ls = np.zeros((LS_ROWS, W), np.int64)
-    s_cap = 3 * max_depth + 2
+    # The stacks start small and grow: a lane rarely holds more than a few subpatches, and
+    # the full bound (3 D + 1 per lane) would be a fresh ~200 KB mapping per call
+    s_cap = 8
     st_q = np.empty((W, s_cap, 48), np.int64)
     st_m = np.empty((W, s_cap, 3), np.int64)
     st_b = np.empty((W, s_cap, 6))
@@ -306,6 +316,11 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
                 a = k // 2
                 b = k % 2
                 s = st_n[lane]
+                if s == s_cap:
+                    s_cap *= 2
+                    st_q = _grown_stack(st_q, s_cap)
+                    st_m = _grown_stack(st_m, s_cap)
+                    st_b = _grown_stack(st_b, s_cap)
                 for y in range(48):
                     v = gv[_QUAD_ROWS[k, y], lane]
                     if trunc:
