@@ -34,7 +34,7 @@ from solidray.kernel._chip import (  # noqa: E402
     intersect_pair, quadrant_tests, split_grid, workspace)
 from solidray.kernel._lanes import search_pairs  # noqa: E402
 from solidray.kernel._simd import (  # noqa: E402
-    CODE_ROWS, LANES, LP_ACC, LP_BOX, LP_INV, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS, LS_ACTIVE,
+    CODE_ROWS, LANES, LP_ACC, LP_BOX, LP_INV, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS, LS_PAIR,
     LS_ROWS, advance, quadrant_tests as lane_tests, split_extents, take_quadrants)
 
 from _baseline import baseline_rays  # noqa: E402
@@ -412,7 +412,7 @@ def prof_lanes(n):
     tv = np.zeros((8, LANES))
     code = np.zeros((CODE_ROWS, LANES), np.int64)
     ls = np.zeros((LS_ROWS, LANES), np.int64)
-    ls[LS_ACTIVE] = 1
+    ls[LS_PAIR] = 0
     sel = np.zeros(LANES, np.int64)
     acc = 0
     for k in range(n):

@@ -20,7 +20,8 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import JIT, grown, intersect_pair, slab, workspace
+from .kernel._chip import (JIT, grown, intersect_pair, inverse_direction, slab, slab_widen,
+                           workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
 
@@ -272,21 +273,18 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
     Returns ``(pair_ray, pair_patch)``, in ray order and, per ray, in BVH leaf order.
     """
     cap = max(16, 4 * (r1 - r0))
-    pair_ray = np.empty(cap, np.int64)
-    pair_patch = np.empty(cap, np.int64)
+    pairs = np.empty((cap, 2), np.int64)
     n = 0
-    u = 2.0 ** -53
-    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    widen = slab_widen()
     node_stack = np.empty(128, np.int64)
     bx = np.empty((2, 3))
     inv = np.empty(3)
     if blo.shape[0] == 0:
-        return pair_ray[:0], pair_patch[:0]
+        return pairs[:0, 0].copy(), pairs[:0, 1].copy()
     for r in range(r0, r1):
         o = origins[r]
         d = dirs[r]
-        for c in range(3):
-            inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
+        inverse_direction(d, inv)
         ns = 1
         node_stack[0] = 0
         while ns > 0:
@@ -300,9 +298,9 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
                 continue
             if bchild[k] >= 0:
                 if ns + 2 > node_stack.shape[0]:
-                    grown = np.empty(2 * node_stack.shape[0], np.int64)
-                    grown[:ns] = node_stack[:ns]
-                    node_stack = grown
+                    wider = np.empty(2 * node_stack.shape[0], np.int64)
+                    wider[:ns] = node_stack[:ns]
+                    node_stack = wider
                 node_stack[ns] = bchild[k] + 1
                 node_stack[ns + 1] = bchild[k]
                 ns += 2
@@ -325,16 +323,11 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
                     continue
                 if n == cap:
                     cap *= 2
-                    g1 = np.empty(cap, np.int64)
-                    g2 = np.empty(cap, np.int64)
-                    g1[:n] = pair_ray[:n]
-                    g2[:n] = pair_patch[:n]
-                    pair_ray = g1
-                    pair_patch = g2
-                pair_ray[n] = r
-                pair_patch[n] = p
+                    pairs = grown(pairs, n, cap)
+                pairs[n, 0] = r
+                pairs[n, 1] = p
                 n += 1
-    return pair_ray[:n], pair_patch[:n]
+    return pairs[:n, 0].copy(), pairs[:n, 1].copy()
 
 
 @njit(**JIT)
@@ -342,8 +335,8 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
                    max_depth, stage_length, stages, accuracy, nearest, max_results):
     """The chip's own search (:func:`_chip.intersect_pair`) for the pairs ``todo``.
 
-    A pair whose results overflow the room is searched again with more room, up to
-    ``max_results``, then 4 levels shallower each time (counted in column 3 of ``counts``).
+    A pair with more than ``max_results`` results is searched again 4 levels shallower,
+    each time (counted in column 3 of ``counts``); nearest mode needs room for one.
     Returns rows as :func:`solidray.kernel._lanes.search_pairs` (pair, iu, iv, depth) and
     (t_in, t_out, normal), and per-pair counts (nodes, subdivisions, results, reductions).
     """
@@ -354,7 +347,7 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
     out_f = np.empty((cap, 5))
     n_out = 0
     ws = workspace(max_depth)
-    r_cap = min(64, max_results)
+    r_cap = 1 if nearest else max_results
     res_i = np.empty((r_cap, 3), np.int64)
     res_f = np.empty((r_cap, 5))
     for x in todo:
@@ -368,13 +361,8 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
             counts[x, 1] += subs
             if nres <= r_cap:
                 break
-            if r_cap < max_results:
-                r_cap = min(2 * r_cap, max_results)
-                res_i = np.empty((r_cap, 3), np.int64)
-                res_f = np.empty((r_cap, 5))
-            else:
-                depth = max(1, depth - 4)
-                counts[x, 3] += 1
+            depth = max(1, depth - 4)
+            counts[x, 3] += 1
         counts[x, 2] = nres
         if n_out + nres > cap:
             cap = 2 * (n_out + nres)

@@ -938,9 +938,8 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     gn = _outward_normals(cp_all, fp, sign[fp], gu, gv,
                           np.ascontiguousarray(hits.normal[first[g_first]], dtype=np.float64),
                           tolerances.DEGENERATE_NORMAL_REL)
-    return Crossings(ray=hits.ray[first[g_first]], solid=patches.solid[fp],
-                     patch=hits.patch[first[g_first]], t=g_t, t_lo=g_lo, t_hi=g_hi, kind=net,
-                     u=gu, v=gv, normal=gn)
+    return Crossings(ray=i_ray[g_first], solid=i_solid[g_first], patch=fp, t=g_t, t_lo=g_lo,
+                     t_hi=g_hi, kind=net, u=gu, v=gv, normal=gn)
 
 
 @njit(**_JIT)

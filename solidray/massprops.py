@@ -926,8 +926,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         counts ``inconsistent``, ``repaired``.
     frame : RayFrame
     tolerance : float
-        Relative tolerance (see the module's docstring); the quadrature aims at
-        ``QUADRATURE_SHARE * tolerance``.
+        Relative tolerance (see the module's docstring); the stopping test is on the
+        propagated estimates, with what ``fixed_errors`` leave of it (less
+        ``MASSPROPS_BUDGET_MARGIN``, at least ``MASSPROPS_QUADRATURE_FLOOR``).
     volume_only : bool
         Control only the volume's error (the other moments are still returned).
     gauss_points : int
@@ -1101,10 +1102,10 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # |Q_cell - sum Q_children| estimates the cell rule's error; the children's sum
         # (the value used) is charged the fraction of it that its own error is
         # asymptotically (MASSPROPS_CHILD_ERROR_FACTOR)
+        same = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
+            sig0[kids] == sig0[frontier][:, None], axis=1)
         if use_model[0]:
-            same0 = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
-                sig0[kids] == sig0[frontier][:, None], axis=1)
-            sel = np.flatnonzero(~same0)
+            sel = np.flatnonzero(~same)
             if sel.size:
                 co, ck, un, model_kind[sel] = _correct(ray_l, frontier[sel], kids[sel], gq,
                                                        gqw)
@@ -1121,8 +1122,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             unc_f[sel] = un
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
-        same = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
-            sig0[kids] == sig0[frontier][:, None], axis=1)
         force = ~same & (L + 1 < struct_level)
         leaf_cell = np.concatenate([leaf_cell, frontier])
         leaf_kids = np.concatenate([leaf_kids, kids])

@@ -2,15 +2,17 @@
 solids against the divergence theorem (written here, independent of solidray), STEP models
 against OCCT, the error estimate against the actual error, determinism, and the CLI.
 
-Budget: at the default tolerance 1e-6 the models whose runs take ~10 s are compared with
-OCCT here (the others are recorded in the xfail reasons, measured with ``python
-bench/massprops.py``); the other model comparisons run at a coarse tolerance where the
+Budget: at the default tolerance 1e-6 the models whose runs take up to ~15 s are compared
+with OCCT here; the slower ones that meet the targets run with ``SOLIDRAY_SLOW_TESTS=1``,
+and those that do not are strict xfails with the figures measured by ``python
+bench/massprops.py``.  The other model comparisons run at a coarse tolerance where the
 estimate must still bound the error.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -298,14 +300,18 @@ def test_model_coarse_against_occt(name):
 # model's estimate reaches 1e-6 within the budget except cone, but the actual errors meet
 # the targets on 14 of the 16 models (vase against its corrected reference: see
 # models/make_models.py PLAIN_GAUSS), and every estimate bounds its error.  The models
-# that do so in ~15 s run here; the others are recorded.
+# that do so in ~15 s run here.  Those that meet the targets more slowly run only with
+# SOLIDRAY_SLOW_TESTS=1 (a skip, not an xfail: they are expected to pass); those that do
+# not meet them are strict xfails, with the measured figures.
 DEFAULT_FAST = ["bspline_block", "cone", "far_from_origin", "filleted_bracket", "huge_sphere",
                 "nurbs_sphere", "shelled_box", "sphere", "torus", "vase"]
-_MEASURED = {
-    "assembly_two": "meets the targets (volume 6.1e-8, inertia 1.7e-7) but takes ~70 s (2 solids)",
+DEFAULT_SLOW = {
+    "assembly_two": "meets the targets (volume 6.1e-8, inertia 1.7e-7) but takes ~65 s (2 solids)",
     "box_with_holes": "meets the targets (volume 9.5e-8, estimate 5.4e-6) in ~17 s",
-    "cylinder": "meets the targets (volume 2.1e-7, estimate 6.2e-6) in ~40 s",
-    "tiny_part": "meets the targets (volume 2.8e-7, estimate 8.3e-6) in ~27 s",
+    "cylinder": "meets the targets (volume 2.1e-7, estimate 6.2e-6) in ~35 s",
+    "tiny_part": "meets the targets (volume 2.8e-7, estimate 8.3e-6) in ~26 s",
+}
+_MEASURED = {
     "loft": "inertia error 3.5e-5 (> 1e-5) against reference.json whatever the rays; the "
             "reference is what is off: trimesh on OCCT's tessellations at 1e-3, 3e-4, 1e-4 mm "
             "converges to solidray's values (Ixx 4863930, 4863975, 4863994; solidray 4863997; "
@@ -320,6 +326,10 @@ def _default_params():
     for name in sorted(REF["models"]):
         if name in DEFAULT_FAST:
             out.append(name)
+        elif name in DEFAULT_SLOW:
+            out.append(pytest.param(name, marks=pytest.mark.skipif(
+                not os.environ.get("SOLIDRAY_SLOW_TESTS"),
+                reason=DEFAULT_SLOW[name] + "; set SOLIDRAY_SLOW_TESTS=1 to run")))
         else:
             out.append(pytest.param(name, marks=pytest.mark.xfail(
                 run=False, strict=True, reason=_MEASURED.get(name, "not measured"))))

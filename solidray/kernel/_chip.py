@@ -321,43 +321,77 @@ def slab(box, o, d, inv, widen):
 
 
 @njit(**INLINE)
-def corner_normal(g, a, b, frame, out):
-    """Normal of quadrant (a, b) from its four corner control points (paper, Extensions).
+def corner_cross(x00, y00, z00, x03, y03, z03, x30, y30, z30, x33, y33, z33):
+    """Unnormalized normal from a subpatch's four corner control points (grid units).
 
     The corners lie on the patch.  The diagonals' cross product ``(P33 - P00) x (P03 - P30)``
     is twice ``dS/du x dS/dv`` for a planar parallelogram and stays non-zero when one edge
-    collapses (a sphere pole).  The result is rotated back to world axes and normalized;
-    a patch with all corners equal gets the zero vector.
+    collapses (a sphere pole); when both diagonals are parallel the sums of opposite edges
+    are used.  Returns (n0, n1, n2) in the chip frame.
     """
-    i0 = 3 * a
-    j0 = 3 * b
-    a0 = float(g[0, i0 + 3, j0 + 3] - g[0, i0, j0])
-    a1 = float(g[1, i0 + 3, j0 + 3] - g[1, i0, j0])
-    a2 = float(g[2, i0 + 3, j0 + 3] - g[2, i0, j0])
-    b0 = float(g[0, i0, j0 + 3] - g[0, i0 + 3, j0])
-    b1 = float(g[1, i0, j0 + 3] - g[1, i0 + 3, j0])
-    b2 = float(g[2, i0, j0 + 3] - g[2, i0 + 3, j0])
+    a0 = float(x33 - x00)
+    a1 = float(y33 - y00)
+    a2 = float(z33 - z00)
+    b0 = float(x03 - x30)
+    b1 = float(y03 - y30)
+    b2 = float(z03 - z30)
     n0 = a1 * b2 - a2 * b1
     n1 = a2 * b0 - a0 * b2
     n2 = a0 * b1 - a1 * b0
     if n0 == 0.0 and n1 == 0.0 and n2 == 0.0:
         # Both diagonals parallel: fall back to the sums of opposite edges
-        a0 = float(g[0, i0 + 3, j0] - g[0, i0, j0] + g[0, i0 + 3, j0 + 3] - g[0, i0, j0 + 3])
-        a1 = float(g[1, i0 + 3, j0] - g[1, i0, j0] + g[1, i0 + 3, j0 + 3] - g[1, i0, j0 + 3])
-        a2 = float(g[2, i0 + 3, j0] - g[2, i0, j0] + g[2, i0 + 3, j0 + 3] - g[2, i0, j0 + 3])
-        b0 = float(g[0, i0, j0 + 3] - g[0, i0, j0] + g[0, i0 + 3, j0 + 3] - g[0, i0 + 3, j0])
-        b1 = float(g[1, i0, j0 + 3] - g[1, i0, j0] + g[1, i0 + 3, j0 + 3] - g[1, i0 + 3, j0])
-        b2 = float(g[2, i0, j0 + 3] - g[2, i0, j0] + g[2, i0 + 3, j0 + 3] - g[2, i0 + 3, j0])
+        a0 = float(x30 - x00 + x33 - x03)
+        a1 = float(y30 - y00 + y33 - y03)
+        a2 = float(z30 - z00 + z33 - z03)
+        b0 = float(x03 - x00 + x33 - x30)
+        b1 = float(y03 - y00 + y33 - y30)
+        b2 = float(z03 - z00 + z33 - z30)
         n0 = a1 * b2 - a2 * b1
         n1 = a2 * b0 - a0 * b2
         n2 = a0 * b1 - a1 * b0
-    # Back to world axes: frame rows are the chip axes
-    for k in range(3):
-        out[k] = frame[0, k] * n0 + frame[1, k] * n1 + frame[2, k] * n2
+    return n0, n1, n2
+
+
+@njit(**INLINE)
+def world_unit(n0, n1, n2, e1x, e1y, e1z, e2x, e2y, e2z, e3x, e3y, e3z, out):
+    """Rotate a chip-frame vector back to world axes (the frame's rows are e1, e2, e3)
+    and normalize it into ``out (3,)``; a zero vector stays zero."""
+    out[0] = e1x * n0 + e2x * n1 + e3x * n2
+    out[1] = e1y * n0 + e2y * n1 + e3y * n2
+    out[2] = e1z * n0 + e2z * n1 + e3z * n2
     nn = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
     if nn > 0.0:
         for k in range(3):
             out[k] /= nn
+
+
+@njit(**INLINE)
+def corner_normal(g, a, b, frame, out):
+    """Normal of quadrant (a, b) of a split grid from its corners (paper, Extensions):
+    :func:`corner_cross`, rotated back to world axes and normalized (:func:`world_unit`)."""
+    i0 = 3 * a
+    j0 = 3 * b
+    n0, n1, n2 = corner_cross(
+        g[0, i0, j0], g[1, i0, j0], g[2, i0, j0],
+        g[0, i0, j0 + 3], g[1, i0, j0 + 3], g[2, i0, j0 + 3],
+        g[0, i0 + 3, j0], g[1, i0 + 3, j0], g[2, i0 + 3, j0],
+        g[0, i0 + 3, j0 + 3], g[1, i0 + 3, j0 + 3], g[2, i0 + 3, j0 + 3])
+    world_unit(n0, n1, n2, frame[0, 0], frame[0, 1], frame[0, 2], frame[1, 0], frame[1, 1],
+               frame[1, 2], frame[2, 0], frame[2, 1], frame[2, 2], out)
+
+
+@njit(**INLINE)
+def slab_widen():
+    """Relative widening of a slab's t-interval, ``2 gamma_3`` (see :func:`slab`)."""
+    u = 2.0 ** -53
+    return 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+
+
+@njit(**INLINE)
+def inverse_direction(d, inv):
+    """``inv = 1 / d`` componentwise, 0 where d is 0 (the slab tests' convention)."""
+    for c in range(3):
+        inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
 
 
 @njit(**JIT)
@@ -453,10 +487,9 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
     nrm = fs[2]
     root = fs[5:7]
     kids_t = fs[7]
-    for c in range(3):
-        inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
+    inverse_direction(d, inv)
     u = 2.0 ** -53
-    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    widen = slab_widen()
     pad_table(max_depth, guard, stage_length, stages, pre, pad_hi, store)
     pad_lo = pre
     cap = res_i.shape[0]

@@ -19,21 +19,19 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chip import INLINE, JIT, chip_ray, grown, pad_table, root_entry
+from ._chip import (INLINE, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
+                    root_entry, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
-                    LS_ACTIVE, LS_DEPTH, LS_IU, LS_IV, LS_ROWS, LS_SUBS, advance,
+                    LS_DEPTH, LS_IU, LS_IV, LS_PAIR, LS_ROWS, LS_SUBS, advance,
                     lowest_lane, quadrant_tests, split_extents, take_quadrants)
 
-# Per-pair parameters, columns of the (n_pairs, _NP) float table
-_OM = 0        # 0..2: ray origin moved to its entry point, grid units
-_INV = 3       # 3..5: 1 / direction (0 where the component is 0)
-_PADLO = 6     # downward padding: pre + origin-move pad
-_UNIT = 7      # grid units per world unit
-_TENTRY = 8    # t of the entry point, grid units
-_ACC = 9       # accuracy, grid units
-_FRAME = 10    # 10..18: chip axes in world coordinates, rows
-_NP = 19
+# Per-pair parameters the results need, columns of the (n_pairs, _NP) float table (what the
+# tests need is in the lane's rows of ``lp``)
+_UNIT = 0      # grid units per world unit
+_TENTRY = 1    # t of the entry point, grid units
+_FRAME = 2     # 2..10: chip axes in world coordinates, rows
+_NP = 11
 
 # Rows of a split grid (147, 8) holding quadrant k's control points, in q's row order
 _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
@@ -42,32 +40,35 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
 
 
 @njit(**INLINE)
-def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, q, p, m,
-           o, d, inv, om, root, frame, pf, x):
-    """Prescale pair x (as :func:`_chip.intersect_pair` and the start of ``search``).
+def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, max_depth,
+           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane):
+    """Prescale pair x into ``lane`` (as :func:`_chip.intersect_pair` and the start of
+    ``search``).
 
-    Fills ``q (3, 4, 4)``, the padded root box ``root (2, 3)`` and the pair's row ``pf[x]``
-    (see the column constants); returns whether the ray meets the root box.  ``m, o, d,
-    inv, om`` are (3,) scratch.  Whole arrays and indices, no views: in this loop a view's
-    reference counting costs more than the arithmetic.
+    Fills ``q (3, 4, 4)``, the lane's test parameters in ``lp`` (origin moved to the entry
+    point, 1/direction, padding, accuracy, the padded root box) and the pair's row
+    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.
+    ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are scratch.  Whole arrays and indices,
+    no views: in this loop a view's reference counting costs more than the arithmetic.
     """
     unit, pre, acc_grid = chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy,
                                    q, p, m, o, d, frame)
-    for c in range(3):
-        inv[c] = 1.0 / d[c] if d[c] != 0.0 else 0.0
-    u = 2.0 ** -53
-    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    inverse_direction(d, inv)
     # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
     t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
     if t_in > t_out:
         return False
     for c in range(3):
-        pf[x, _OM + c] = om[c]
-        pf[x, _INV + c] = inv[c]
-    pf[x, _PADLO] = pre + move_pad
+        lp[LP_OM + c, lane] = om[c]
+        lp[LP_INV + c, lane] = inv[c]
+        lp[LP_BOX + c, lane] = root[0, c]
+        lp[LP_BOX + 3 + c, lane] = root[1, c]
+    lp[LP_PADLO, lane] = pre + move_pad
+    lp[LP_PADHI, lane] = (pre + move_pad) + depth_pad[1]
+    lp[LP_ACC, lane] = acc_grid
+    lp[LP_LEAF, lane] = 1.0 if max_depth <= 1 else 0.0
     pf[x, _UNIT] = unit
     pf[x, _TENTRY] = t_in
-    pf[x, _ACC] = acc_grid
     for a in range(3):
         for b in range(3):
             pf[x, _FRAME + 3 * a + b] = frame[a, b]
@@ -85,77 +86,48 @@ def _grown_stack(st, cap):
 @njit(**INLINE)
 def _lane_normal(g, lane, a, b, pf, x, out):
     """:func:`_chip.corner_normal` of quadrant (a, b) of one lane of a split grid (pair x)."""
-    i0 = 3 * a
-    j0 = 3 * b
-    r00 = 7 * i0 + j0
-    r33 = 7 * (i0 + 3) + j0 + 3
-    r03 = 7 * i0 + j0 + 3
-    r30 = 7 * (i0 + 3) + j0
-    a0 = float(g[r33, lane] - g[r00, lane])
-    a1 = float(g[49 + r33, lane] - g[49 + r00, lane])
-    a2 = float(g[98 + r33, lane] - g[98 + r00, lane])
-    b0 = float(g[r03, lane] - g[r30, lane])
-    b1 = float(g[49 + r03, lane] - g[49 + r30, lane])
-    b2 = float(g[98 + r03, lane] - g[98 + r30, lane])
-    n0 = a1 * b2 - a2 * b1
-    n1 = a2 * b0 - a0 * b2
-    n2 = a0 * b1 - a1 * b0
-    if n0 == 0.0 and n1 == 0.0 and n2 == 0.0:
-        a0 = float(g[r30, lane] - g[r00, lane] + g[r33, lane] - g[r03, lane])
-        a1 = float(g[49 + r30, lane] - g[49 + r00, lane] + g[49 + r33, lane] - g[49 + r03, lane])
-        a2 = float(g[98 + r30, lane] - g[98 + r00, lane] + g[98 + r33, lane] - g[98 + r03, lane])
-        b0 = float(g[r03, lane] - g[r00, lane] + g[r33, lane] - g[r30, lane])
-        b1 = float(g[49 + r03, lane] - g[49 + r00, lane] + g[49 + r33, lane] - g[49 + r30, lane])
-        b2 = float(g[98 + r03, lane] - g[98 + r00, lane] + g[98 + r33, lane] - g[98 + r30, lane])
-        n0 = a1 * b2 - a2 * b1
-        n1 = a2 * b0 - a0 * b2
-        n2 = a0 * b1 - a1 * b0
-    for k in range(3):
-        out[k] = (pf[x, _FRAME + k] * n0 + pf[x, _FRAME + 3 + k] * n1
-                  + pf[x, _FRAME + 6 + k] * n2)
-    nn = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-    if nn > 0.0:
-        for k in range(3):
-            out[k] /= nn
+    r00 = 7 * (3 * a) + 3 * b
+    r03 = r00 + 3
+    r30 = r00 + 21
+    r33 = r00 + 24
+    n0, n1, n2 = corner_cross(
+        g[r00, lane], g[49 + r00, lane], g[98 + r00, lane],
+        g[r03, lane], g[49 + r03, lane], g[98 + r03, lane],
+        g[r30, lane], g[49 + r30, lane], g[98 + r30, lane],
+        g[r33, lane], g[49 + r33, lane], g[98 + r33, lane])
+    f = _FRAME
+    world_unit(n0, n1, n2, pf[x, f], pf[x, f + 1], pf[x, f + 2], pf[x, f + 3], pf[x, f + 4],
+               pf[x, f + 5], pf[x, f + 6], pf[x, f + 7], pf[x, f + 8], out)
 
 
 @njit(**INLINE)
 def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
-               guard, accuracy, depth_pad, max_depth, q, p, m, o, d, inv, om, root, frame, pf,
-               counts, qv, lane_pair, ls, lp):
+               guard, accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root,
+               frame, pf, counts, qv, ls, lp):
     """Load the next pair whose root box the ray meets into ``lane``; return the pair cursor.
 
-    Pairs whose root box the ray misses count one node and are done.  ``lane_pair[lane]``
-    is left at -1 (and the lane inactive) when no pair is left.  ``m, o, d, inv, om``:
-    (3,) float scratch.
+    Pairs whose root box the ray misses count one node and are done.  ``ls[LS_PAIR, lane]``
+    is left at -1 (the lane idle) when no pair is left.  ``m, o, d, inv, om, root``:
+    float scratch.
     """
-    ls[LS_ACTIVE, lane] = 0
+    ls[LS_PAIR, lane] = -1
     n_pairs = pair_patch.shape[0]
     while next_pair < n_pairs:
         x = next_pair
         next_pair += 1
         counts[x, 0] = 1
         if _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame, bits, guard,
-                  accuracy, depth_pad, q, p, m, o, d, inv, om, root, frame, pf, x):
+                  accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root, frame,
+                  pf, x, lp, lane):
             for c in range(3):
                 for i in range(4):
                     for j in range(4):
                         qv[16 * c + 4 * i + j, lane] = q[c, i, j]
-            lane_pair[lane] = x
+            ls[LS_PAIR, lane] = x
             ls[LS_DEPTH, lane] = 0
             ls[LS_IU, lane] = 0
             ls[LS_IV, lane] = 0
             ls[LS_SUBS, lane] = 0
-            ls[LS_ACTIVE, lane] = 1
-            for c in range(3):
-                lp[LP_OM + c, lane] = pf[x, _OM + c]
-                lp[LP_INV + c, lane] = pf[x, _INV + c]
-                lp[LP_BOX + c, lane] = root[0, c]
-                lp[LP_BOX + 3 + c, lane] = root[1, c]
-            lp[LP_PADLO, lane] = pf[x, _PADLO]
-            lp[LP_PADHI, lane] = pf[x, _PADLO] + depth_pad[1]
-            lp[LP_ACC, lane] = pf[x, _ACC]
-            lp[LP_LEAF, lane] = 1.0 if max_depth <= 1 else 0.0
             return next_pair
     return next_pair
 
@@ -206,7 +178,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     store = np.zeros(max_depth + 1, np.bool_)
     pad_table(max_depth, guard, stage_length, stages, 0.0, depth_pad, store)
     u = 2.0 ** -53
-    widen = 2.0 * (3.0 * u / (1.0 - 3.0 * u))
+    widen = slab_widen()
 
     # The common path (one quadrant to go on with, no result) runs in `advance` when the
     # padding grows by the same step at every level (no stage stores)
@@ -226,8 +198,8 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     tv = np.zeros((8, W))
     code = np.zeros((CODE_ROWS, W), np.int64)
     sel = np.full(W, -1, np.int64)
-    lane_pair = np.full(W, -1, np.int64)
     ls = np.zeros((LS_ROWS, W), np.int64)
+    ls[LS_PAIR] = -1
     # The stacks start small and grow: a lane rarely holds more than a few subpatches, and
     # the full bound (3 D + 1 per lane) would be a fresh ~200 KB mapping per call
     s_cap = 8
@@ -251,10 +223,9 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     active = 0
     for lane in range(W):
         next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                               world_frame, bits, guard, accuracy, depth_pad, max_depth, q, p,
-                               m, o, d, inv, om, root, frame, pf, counts, qv,
-                               lane_pair, ls, lp)
-        if lane_pair[lane] >= 0:
+                               world_frame, bits, guard, accuracy, depth_pad, max_depth, widen,
+                               q, p, m, o, d, inv, om, root, frame, pf, counts, qv, ls, lp)
+        if ls[LS_PAIR, lane] >= 0:
             active += 1
 
     while active > 0:
@@ -268,7 +239,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         while todo != 0:
             lane = lowest_lane(todo)
             todo &= todo - 1
-            x = lane_pair[lane]
+            x = ls[LS_PAIR, lane]
             cd = ls[LS_DEPTH, lane] + 1
             iu = ls[LS_IU, lane]
             iv = ls[LS_IV, lane]
@@ -360,15 +331,14 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
                 lp[LP_LEAF, lane] = 1.0 if dn >= max_depth else 0.0
                 continue
             # This pair is done: count its subdivisions, take the next pair
-            x = lane_pair[lane]
+            x = ls[LS_PAIR, lane]
             counts[x, 0] += 4 * ls[LS_SUBS, lane]
             counts[x, 1] += ls[LS_SUBS, lane]
-            lane_pair[lane] = -1
             next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                                   world_frame, bits, guard, accuracy, depth_pad, max_depth, q,
-                                   p, m, o, d, inv, om, root, frame, pf, counts, qv,
-                                   lane_pair, ls, lp)
-            if lane_pair[lane] < 0:
+                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
+                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
+                                   ls, lp)
+            if ls[LS_PAIR, lane] < 0:
                 active -= 1
         if stages > 1:
             for lane in range(W):

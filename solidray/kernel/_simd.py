@@ -24,8 +24,8 @@ Layouts (C-contiguous int64, lanes last, ``LANES`` = 8 columns)
   ``6 k + 2 c + 1`` (hi); ``tt (8, 8)`` float: row ``2 k`` t_in, ``2 k + 1`` t_out;
 * ``code (7, 8)`` int: rows 0-3 per quadrant 0 (missed), 1 (hit: descend) or 2 (hit and
   a result: below the accuracy, or at the maximum depth); then :data:`CODE_FIRST`,
-  :data:`CODE_DESCEND`, :data:`CODE_RESULTS` and :data:`CODE_SLOW` (see :func:`advance`);
-* ``ls (5, 8)`` int: per-lane state, rows :data:`LS_DEPTH` ... :data:`LS_ACTIVE`.
+  :data:`CODE_DESCEND` and :data:`CODE_RESULTS`;
+* ``ls (5, 8)`` int: per-lane state, rows :data:`LS_DEPTH` ... :data:`LS_PAIR`.
 """
 from __future__ import annotations
 
@@ -42,11 +42,11 @@ LP_OM, LP_INV, LP_PADLO, LP_PADHI, LP_ACC, LP_BOX, LP_LEAF = 0, 3, 6, 7, 8, 9, 1
 LP_ROWS = 16
 #: Rows of ``code`` after the four per-quadrant codes: the first quadrant to descend into
 #: (-1 if none), how many to descend into, how many results.
-CODE_FIRST, CODE_DESCEND, CODE_RESULTS, CODE_SLOW = 4, 5, 6, 7
-CODE_ROWS = 8
+CODE_FIRST, CODE_DESCEND, CODE_RESULTS = 4, 5, 6
+CODE_ROWS = 7
 #: Rows of the int64 lane state ``ls (5, 8)``: depth, (iu, iv) of the current subpatch,
-#: subdivisions since the lane took its pair, and 1 for a lane that holds a pair.
-LS_DEPTH, LS_IU, LS_IV, LS_SUBS, LS_ACTIVE = 0, 1, 2, 3, 4
+#: subdivisions since the lane took its pair, and the pair (-1: the lane is idle).
+LS_DEPTH, LS_IU, LS_IV, LS_SUBS, LS_PAIR = 0, 1, 2, 3, 4
 LS_ROWS = 5
 
 _I64 = ir.IntType(64)
@@ -313,10 +313,10 @@ def advance(typingctx, code, ls, lp, sel, leaf_depth, pad_step, fast_ok):
     with it: ``sel`` gets the quadrant, its depth and (iu, iv) are updated, its padding
     grows by ``pad_step`` (the rounding model's growth per level, exact in float64) and
     its leaf flag is set when the new depth reaches ``leaf_depth``.  Every other active
-    lane gets ``sel = -1`` and ``code[CODE_SLOW] = 1``, for the scalar host code.
+    lane gets ``sel = -1``, for the scalar host code.
 
-    Returns the lanes of ``code[CODE_SLOW]`` as a bit mask (bit ``lane``), so that the
-    host visits just those.
+    Returns those other active lanes as a bit mask (bit ``lane``), so that the host visits
+    just them.
     """
     _check("code", code)
     _check("ls", ls)
@@ -344,12 +344,11 @@ def advance(typingctx, code, ls, lp, sel, leaf_depth, pad_step, fast_ok):
         leaf_at = splat(args[4], _VEC)
         step = splat(args[5], _FVEC)
         ok = builder.icmp_unsigned("!=", args[6], ir.Constant(args[6].type, 0))
-        active = builder.icmp_signed("!=", la.load(LS_ACTIVE), iconst(0))
+        active = builder.icmp_signed(">=", la.load(LS_PAIR), iconst(0))
         fast = builder.and_(active, builder.icmp_signed("==", ca.load(CODE_DESCEND), iconst(1)))
         fast = builder.and_(fast, builder.icmp_signed("==", ca.load(CODE_RESULTS), iconst(0)))
         fast = builder.and_(fast, splat(ok, ir.VectorType(ir.IntType(1), LANES)))
         slow = builder.and_(active, builder.not_(fast))
-        ca.store(CODE_SLOW, builder.zext(slow, _VEC))
         la.store(LS_SUBS, builder.add(la.load(LS_SUBS), builder.zext(active, _VEC)))
         first = ca.load(CODE_FIRST)
         sa.store(0, builder.select(fast, first, iconst(-1)))
