@@ -2,7 +2,7 @@
 
     python bench/massprops.py [--tolerance 1e-6 | --tolerances 1e-4,1e-5,1e-6] [--max-rays N]
                               [--threads T] [MODEL ...]
-    python bench/massprops.py --depths [--tolerance 1e-3] [MODEL ...]
+    python bench/massprops.py --depths [--tolerance 1e-6] [--max-rays 60000] [MODEL ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -13,8 +13,12 @@ the smallest ratio of estimate to actual error (how pessimistic the estimate is)
 target of 2 s per part is checked in the last column.  ``--tolerances`` runs each model
 at several tolerances (error against rays and seconds).
 
-``--depths`` runs one tolerance at several chip depths D (refine=True) and reports time,
-rays and inconsistent rays: the measurement behind ``MASSPROPS_REFINED_DEPTH``.
+``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
+of a full-depth (D = 21) run per model, casts those rays again with each shallow depth D
+plus the full-depth re-cast of the rays it leaves in doubt (``repair_config``), and
+reports the time of both casts, their ratio, the rays re-cast, and how far each ray's
+span sum T0 differs from the full-depth one (max over rays, relative to the box chord,
+and rays differing by more than 1e-9 of it).
 """
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 from solidray.cad_import import load_step  # noqa: E402
 from solidray.kernel import KernelConfig  # noqa: E402
+from solidray import grouping, massprops as _mp  # noqa: E402
+from solidray.allhits import build_bvh  # noqa: E402
 from solidray.massprops import mass_properties  # noqa: E402
 
 REF = json.loads((ROOT / "models" / "reference.json").read_text())
@@ -47,6 +53,62 @@ def errors(p, name, diag):
     return act, est
 
 
+def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
+    """Per-ray comparison of shallow chips (+ full-depth re-cast) with the full-depth chip."""
+    print(f"rays of a D={full} run at tolerance {tol:g} (max {max_rays} rays), cast again")
+    print(f"{'model':18s} {'rays':>7s} {'D':>3s} {'s D=' + str(full):>8s} {'s D+':>7s} "
+          f"{'ratio':>6s} {'re-cast':>7s} {'max dT0/chord':>13s} {'differ':>6s}")
+    for name in names:
+        model = load_step(ROOT / "models" / REF["models"][name]["file"])
+        for k in range(len(model.solids)):
+            rec = []
+            make = _mp._make_caster
+
+            def recording(*a, **kw):
+                cast = make(*a, **kw)
+
+                def run(ra, rb):
+                    rec.append((ra.copy(), rb.copy()))
+                    return cast(ra, rb)
+                return run
+            _mp._make_caster = recording
+            try:
+                mass_properties(model, tol, solid=k, max_rays=max_rays, threads=threads,
+                                config=KernelConfig(max_depth=full))
+            finally:
+                _mp._make_caster = make
+            a = np.concatenate([r[0] for r in rec])
+            b = np.concatenate([r[1] for r in rec])
+            sm = model.solid_model(k)
+            frame = _mp.ray_frame(sm.patches.control_points)
+            one = _mp._Solid1(sm, sm.patches, frame, build_bvh(sm.patches.control_points))
+            t0 = time.perf_counter()
+            ref = make(one, KernelConfig(max_depth=full), True, threads)(a, b)
+            t_full = time.perf_counter() - t0
+            chord = frame.t_hi - frame.t_lo
+            for D in shallow:
+                calls = []
+                orig = grouping.spans
+
+                def counting(*a_, **kw):
+                    s = orig(*a_, **kw)
+                    calls.append(s.deepened + s.detected)
+                    return s
+                grouping.spans = counting   # make() imports it: count the re-cast rays
+                try:
+                    t0 = time.perf_counter()
+                    got = make(one, KernelConfig(max_depth=D), True, threads,
+                               KernelConfig(max_depth=full))(a, b)
+                    t_d = time.perf_counter() - t0
+                finally:
+                    grouping.spans = orig
+                dT = np.abs(got.T[:, 0] - ref.T[:, 0]) / chord
+                label = name if len(model.solids) == 1 else f"{name}[{k}]"
+                print(f"{label:18s} {a.size:7d} {D:3d} {t_full:8.2f} {t_d:7.2f} "
+                      f"{t_full / t_d:6.2f} {sum(calls):7d} {dT.max():13.2e} "
+                      f"{int((dT > 1e-9).sum()):6d}", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
@@ -60,18 +122,7 @@ def main(argv=None) -> None:
     warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
     mass_properties(warm, 1e-1)   # numba cache, thread pool
     if args.depths:
-        print(f"tolerance {args.tolerance:g}, refine=True; lengths mm")
-        print(f"{'model':18s} {'D':>3s} {'s':>7s} {'rays':>8s} {'incons':>6s} {'repair':>6s} "
-              f"{'vol err':>9s} {'vol est':>9s}")
-        for name in names:
-            model = load_step(ROOT / "models" / REF["models"][name]["file"])
-            for D in (8, 10, 12, 14, 16, 21):
-                mp = mass_properties(model, args.tolerance, config=KernelConfig(max_depth=D),
-                                     threads=args.threads, max_rays=args.max_rays)
-                act, est = errors(mp.total, name, model.length_scale)
-                print(f"{name:18s} {D:3d} {mp.seconds:7.2f} {mp.total.rays:8d} "
-                      f"{mp.total.inconsistent_rays:6d} {mp.total.repaired_rays:6d} "
-                      f"{act[0]:9.2e} {est[0]:9.2e}", flush=True)
+        depths(names, args.tolerance, args.max_rays or 60_000, args.threads)
         return
     tols = ([float(x) for x in args.tolerances.split(",")] if args.tolerances
             else [args.tolerance])

@@ -69,6 +69,13 @@ class Crossings:
         Parameters on ``patch``.
     normal : (n, 3) float
         Outward unit normal there.
+    folded : (n,) bool
+        Its results' normals (the chip's, oriented) face both ways along the ray: the
+        crossing's boxes hold a silhouette, a tangency, or crossings that the chip did not
+        separate at its depth.
+    polished : (n,) bool
+        Newton (``refine``) converged on every intersection that makes it up, so ``t`` is
+        the float64 root; elsewhere ``t`` is the chip's average.
     """
 
     ray: np.ndarray
@@ -81,6 +88,8 @@ class Crossings:
     u: np.ndarray
     v: np.ndarray
     normal: np.ndarray
+    folded: np.ndarray
+    polished: np.ndarray
 
     def __len__(self):
         return self.ray.shape[0]
@@ -105,6 +114,9 @@ class Spans:
         Rays that were inconsistent and became consistent when re-cast.
     detected : int
         Rays found inconsistent in the first cast (repaired ones included).
+    deepened : int
+        Consistent rays re-cast with ``repair_config`` because a crossing was a touch,
+        folded or not polished (:class:`Crossings`).
     nudge : (R, 3) float
         Offset added to each ray's origin by the repair (zero for most rays).
     crossings : Crossings
@@ -125,6 +137,7 @@ class Spans:
     reason: np.ndarray
     repaired: int
     detected: int
+    deepened: int
     nudge: np.ndarray
     crossings: Crossings
     n_rays: int
@@ -549,7 +562,7 @@ def _intersections(ray, patch, u0, u1, v0, v1, t_in, t_out):
 
 
 @njit(**_JIT)
-def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, iterations,
+def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterations,
             residual_rel, band):
     """Newton on S(u, v) - o - t d = 0 from the chip's averages, in place.
 
@@ -574,6 +587,8 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, iterations,
         Updated.
     keep : (m,) bool
         Updated.
+    done : (m,) bool
+        Set where Newton converged.
     iterations : int
     residual_rel, band : float
     """
@@ -603,6 +618,7 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, iterations,
             u[k] = _clip(u[k], 0.0, 1.0)
             v[k] = _clip(v[k], 0.0, 1.0)
             continue
+        done[k] = True
         # A grazing ray can hit several separate runs of padded boxes near one crossing;
         # they all polish to the same root, so the root joins their t-intervals.
         t_lo[k] = _minimum(t_lo[k], tt - band)
@@ -780,6 +796,26 @@ def _classify(cp, sign, ray, patch, u0, u1, v0, v1, t_in, t_out, normal, d, cros
     return (f_side + l_side) // 2
 
 
+@njit(**_JIT)
+def _folded(sign, ray, patch, normal, d, crossing, n_groups):
+    """(n_groups,) bool: the crossing has results whose oriented chip normals point both
+    with and against the ray (``sign * n . d`` of both signs)."""
+    pos = np.zeros(n_groups, np.bool_)
+    neg = np.zeros(n_groups, np.bool_)
+    for i in range(ray.shape[0]):
+        g = crossing[i]
+        if g < 0:
+            continue
+        r = ray[i]
+        c = sign[patch[i]] * _dot3(normal[i, 0], normal[i, 1], normal[i, 2], d[r, 0], d[r, 1],
+                                   d[r, 2])
+        if c > 0.0:
+            pos[g] = True
+        elif c < 0.0:
+            neg[g] = True
+    return pos & neg
+
+
 # ---------------------------------------------------------------------------------------
 # Step 5: winding
 
@@ -900,7 +936,8 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     if n == 0:
         z = np.zeros(0)
         zi = np.zeros(0, np.int64)
-        return Crossings(zi, zi, zi, z, z, z, zi, z, z, np.zeros((0, 3)))
+        return Crossings(zi, zi, zi, z, z, z, zi, z, z, np.zeros((0, 3)), np.zeros(0, bool),
+                         np.zeros(0, bool))
     o = np.ascontiguousarray(origins, dtype=np.float64)
     d = np.ascontiguousarray(directions, dtype=np.float64)
     h_ray = np.ascontiguousarray(hits.ray, dtype=np.int64)
@@ -911,9 +948,10 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     i_ray = h_ray[first]
     i_patch = h_patch[first]
     keep = np.ones(first.shape[0], bool)
+    done = np.zeros(first.shape[0], bool)
     if refine:
         size = _patch_boxes(cp_all, np.zeros(cp_all.shape[0], np.int64), 1)[0]
-        _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep,
+        _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep, done,
                 tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band))
     # Step 2: trimming
     face = patches.face[i_patch]
@@ -938,8 +976,14 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     gn = _outward_normals(cp_all, fp, sign[fp], gu, gv,
                           np.ascontiguousarray(hits.normal[first[g_first]], dtype=np.float64),
                           tolerances.DEGENERATE_NORMAL_REL)
+    polished = np.ones(g_first.shape[0], bool)
+    np.logical_and.at(polished, group[group >= 0], done[group >= 0])
+    folded = _folded(sign, h_ray, h_patch,
+                     np.ascontiguousarray(hits.normal, dtype=np.float64), d, group[inter_of],
+                     g_first.shape[0])
     return Crossings(ray=i_ray[g_first], solid=i_solid[g_first], patch=fp, t=g_t, t_lo=g_lo,
-                     t_hi=g_hi, kind=net, u=gu, v=gv, normal=gn)
+                     t_hi=g_hi, kind=net, u=gu, v=gv, normal=gn, folded=folded,
+                     polished=polished)
 
 
 @njit(**_JIT)
@@ -998,7 +1042,8 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
 
 
 def spans(source, origins, directions, config: KernelConfig | None = None, *, bvh=None,
-          threads=None, refine=True, origins_outside=None, repair=True) -> Spans:
+          threads=None, refine=True, origins_outside=None, repair=True,
+          repair_config: KernelConfig | None = None) -> Spans:
     """Entry/exit spans of rays through closed, outward-oriented solids.
 
     Parameters
@@ -1022,6 +1067,13 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
         follows from the crossings.
     repair : bool
         Re-cast inconsistent rays from nudged origins (twice at most).
+    repair_config : KernelConfig, optional
+        With ``repair``, first re-cast with this configuration, from their own origins, the
+        rays that are inconsistent and those with a touch, a folded or (``refine``) an
+        unpolished crossing (a deeper chip than ``config``: a shallow search can leave two
+        crossings of a grazing ray in one result box, and call them a touch or one
+        crossing, or start Newton too far away); nudge only the rays it leaves
+        inconsistent (cast with it too).
 
     Returns
     -------
@@ -1048,30 +1100,50 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     n_hits = len(hits)
     n_reduced = int(hits.reduced.sum())
     s_ray, s_solid, s_in, s_out, b_ray, b_solid, b_code = wound
-    cr_keep = ~np.isin(cr.ray, b_ray)
-    s_keep = ~np.isin(s_ray, b_ray)
-    parts = [(s_ray[s_keep], s_solid[s_keep], s_in[s_keep], s_out[s_keep])]
     detected = int(np.unique(b_ray).size)
+    broken = np.unique(b_ray)
+    redo = broken
+    deep = repair and repair_config is not None
+    if deep:
+        if repair_config.nearest:
+            raise ValueError("repair_config needs the all-intersections mode")
+        # Crossings the shallow chip may have merged: touches and folded boxes
+        # (and, polishing, crossings where Newton did not converge from the chip's box)
+        suspect = (cr.kind == 0) | cr.folded
+        if refine:
+            suspect |= ~cr.polished
+        redo = np.union1d(broken, cr.ray[suspect])
+    drop = redo if repair else broken
+    cr_keep = ~np.isin(cr.ray, drop)
+    s_keep = ~np.isin(s_ray, drop)
+    parts = [(s_ray[s_keep], s_solid[s_keep], s_in[s_keep], s_out[s_keep])]
     cparts = [Crossings(*(getattr(cr, f)[cr_keep] for f in Crossings.__dataclass_fields__))]
     nudge = np.zeros_like(o)
     repaired = 0
-    if repair and b_ray.size:
-        # Re-cast the broken rays from origins moved across the direction
+    deepened = int(redo.size - broken.size) if deep else 0
+    if repair and redo.size:
+        # Re-cast: first as they are with the deeper chip (if any), then from origins
+        # moved across the direction, each time the rays still broken
         scale = patches.length_scale
-        todo = np.unique(b_ray)
-        for attempt in range(tolerances.REPAIR_ATTEMPTS):
+        rcfg = repair_config if deep else cfg
+        todo = redo
+        tries = ([0] if deep else []) + list(range(1, tolerances.REPAIR_ATTEMPTS + 1))
+        for attempt in tries:
             if todo.size == 0:
                 break
             dd = d[todo]
-            helper = np.where(np.abs(dd[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-            e1 = np.cross(dd, helper)
-            e1 /= np.linalg.norm(e1, axis=1)[:, None]
-            e2 = np.cross(dd, e1)
-            ang = 2.399963229728653 * (attempt + 1)  # golden angle: a new side each try
-            off = (np.cos(ang) * e1 + np.sin(ang) * e2) * (tolerances.NUDGE_REL * scale * (attempt + 1))
+            if attempt == 0:
+                off = np.zeros((todo.size, 3))
+            else:
+                helper = np.where(np.abs(dd[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+                e1 = np.cross(dd, helper)
+                e1 /= np.linalg.norm(e1, axis=1)[:, None]
+                e2 = np.cross(dd, e1)
+                ang = 2.399963229728653 * attempt  # golden angle: a new side each try
+                off = (np.cos(ang) * e1 + np.sin(ang) * e2) * (tolerances.NUDGE_REL * scale * attempt)
             o2 = o[todo] + off
-            _, cr2, w2 = _cast(patches, face_contains, band, o2, dd, cfg, bvh, threads, refine, outside_fn(o2))
-            r2, so2, i2, x2, br2, _, _ = w2
+            _, cr2, w2 = _cast(patches, face_contains, band, o2, dd, rcfg, bvh, threads, refine, outside_fn(o2))
+            r2, so2, i2, x2, br2, bs2, bc2 = w2
             good = np.setdiff1d(np.arange(todo.size), br2)
             sel = np.isin(r2, good)
             parts.append((todo[r2[sel]], so2[sel], i2[sel], x2[sel]))
@@ -1079,10 +1151,9 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
             cparts.append(Crossings(*((todo[getattr(cr2, f)[csel]] if f == "ray" else getattr(cr2, f)[csel])
                                       for f in Crossings.__dataclass_fields__)))
             nudge[todo[good]] = off[good]
-            repaired += good.size
+            repaired += int(np.isin(todo[good], broken).sum())
+            b_ray, b_solid, b_code = todo[br2], bs2, bc2
             todo = todo[np.unique(br2)] if br2.size else todo[:0]
-        still = np.isin(b_ray, todo)
-        b_ray, b_solid, b_code = b_ray[still], b_solid[still], b_code[still]
     ray = np.concatenate([p[0] for p in parts])
     solid = np.concatenate([p[1] for p in parts])
     t_in = np.concatenate([p[2] for p in parts])
@@ -1094,5 +1165,6 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     reason = np.array([REASONS[c] for c in b_code], dtype=object)
     return Spans(ray=ray[order], solid=solid[order], t_enter=t_in[order], t_exit=t_out[order],
                  inconsistent=b_ray, inconsistent_solid=b_solid, reason=reason,
-                 repaired=repaired, detected=detected, nudge=nudge, crossings=crs, n_rays=o.shape[0],
+                 repaired=repaired, detected=detected, deepened=deepened, nudge=nudge,
+                 crossings=crs, n_rays=o.shape[0],
                  n_solids=patches.n_solids, hits=n_hits, reduced=n_reduced)

@@ -95,7 +95,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numba import njit
@@ -108,7 +108,8 @@ from .kernel import KernelConfig
 from .patchset import PatchSet
 
 __all__ = ["DIRECTION", "MassProperties", "SolidProperties", "mass_properties",
-           "ray_frame", "integrate_rays", "kernel_config", "moments_to_properties",
+           "ray_frame", "integrate_rays", "kernel_config", "repair_config",
+           "moments_to_properties",
            "add_arguments", "run"]
 
 #: The ray direction: (pi/10, e/10, 1) normalized.  Its components are irrational-ish and
@@ -197,8 +198,9 @@ def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None
     """The chip's configuration for a mass-property tolerance.
 
     With ``refine=True`` Newton on the float64 patch gives each crossing's t, so the chip
-    only has to separate crossings and certify where they are:
-    ``MASSPROPS_REFINED_DEPTH`` levels (measured: ``bench/massprops.py --depths``).
+    only has to separate crossings and start Newton: ``MASSPROPS_REFINED_DEPTH`` levels,
+    and the rays that leaves in doubt are cast again by :func:`repair_config`'s deeper
+    chip (measured: ``bench/massprops.py --depths``).
     Without refinement the crossing's t is the result's, whose error ~``2**-D`` of the
     patch must stay below the tolerance: ``D = ceil(log2(1 / tolerance)) + 2``.
     """
@@ -209,6 +211,17 @@ def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None
             max_depth = int(math.ceil(math.log2(1.0 / tolerance))) + 2
         max_depth = max(1, min(max_depth, 2 * bits))
     return KernelConfig(bits=bits, max_depth=max_depth)
+
+
+def repair_config(config: KernelConfig) -> KernelConfig | None:
+    """The deeper chip that re-casts the rays ``config`` leaves inconsistent.
+
+    ``MASSPROPS_REPAIR_DEPTH`` (capped at ``2 L``), or None when ``config`` is as deep.
+    """
+    depth = min(tolerances.MASSPROPS_REPAIR_DEPTH, 2 * config.bits)
+    if config.max_depth >= depth:
+        return None
+    return replace(config, max_depth=depth)
 
 
 # ---------------------------------------------------------------------------------------
@@ -806,7 +819,8 @@ class _Cast:
     faces: np.ndarray = None    # (n, MASSPROPS_MODEL_MAX_CROSSINGS) int: faces crossed, in order
 
 
-def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads):
+def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
+                 repair_config: KernelConfig | None = None):
     from .grouping import spans
 
     fr = solid.frame
@@ -835,7 +849,7 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads):
         n = o.shape[0]
         dd = np.broadcast_to(d, o.shape)
         s = spans(solid.source, o, dd, config, bvh=solid.bvh, threads=threads, refine=refine,
-                  origins_outside=True, repair=True)
+                  origins_outside=True, repair=True, repair_config=repair_config)
         shift = -fr.t_start   # local t = world t + t_start
         T = _ray_sums(n, s.ray, s.t_enter, s.t_exit, shift)
         cr = s.crossings
@@ -1722,6 +1736,9 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     parts, unit, file, warnings, import_s = _prepare(source, solid)
     t_start = time.perf_counter()
     cfg = kernel_config(tolerance, refine=refine) if config is None else config
+    # The chip's shallow default leaves the odd grazing ray inconsistent; those are cast
+    # again at the full depth (an explicit config is used as given)
+    rcfg = (repair_config(cfg) if config is None and refine else None)
     results = []
     all_m = []
     n_parts = len(parts)
@@ -1729,7 +1746,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         t0 = time.perf_counter()
         frame = ray_frame(ps.control_points)
         one = _Solid1(src, ps, frame, build_bvh(ps.control_points))
-        cast = _make_caster(one, cfg, refine, threads)
+        cast = _make_caster(one, cfg, refine, threads, rcfg)
         prog = None
         if progress is not None:
             def prog(rays, ratio, k=k, name=name):

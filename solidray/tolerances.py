@@ -166,13 +166,22 @@ MASSPROPS_PLANE_PAD_REL = 1e-9
 MASSPROPS_START_REL = 1e-2
 
 #: Chip depth when Newton polishes every crossing (refine=True): the chip only has to
-#: separate crossings and certify brackets for Newton.  Measured (bench/massprops.py
-#: --depths, and capped 1e-6 runs): at tolerance 1e-2 D >= 12 leaves no inconsistent ray
-#: and matches D = 21 to 2e-8 at 0.6-0.9x the time, but once refinement concentrates rays
-#: at silhouettes and edges D = 12 leaves inconsistent rays (150k-ray runs: box_with_holes
-#: 5, loft 81, tiny_part 74; volume errors 4e-5..2e-4) where D = 21 leaves none (errors
-#: 3e-7..4e-6) for 1.2-1.6x the time.  So the chip keeps its full depth.
-MASSPROPS_REFINED_DEPTH = 21
+#: separate crossings and give Newton its start.  A shallow chip can leave two crossings
+#: of a grazing ray in one result box (a touch, or one crossing of two), or start Newton
+#: too far away; such rays are recognizable (a touch, a *folded* crossing whose results'
+#: normals face both ways along the ray, an unpolished crossing, an inconsistent count)
+#: and are cast again at MASSPROPS_REPAIR_DEPTH (grouping.spans' ``repair_config``).
+#: Measured (scratch comparison of every ray of 60k-100k-ray, 1e-6 massprops runs on the
+#: 16 models, cast at D = 21 and at D = 12 + 21): no ray's span sums differ by more than
+#: 1e-9 of the chord (before the re-cast criteria: up to 0.5 of it on 1-160 rays per
+#: model), at 1.0-2.0x less time; D = 8 and 10 cost about the same as 12 and deepen more
+#: rays, D = 14 is slower.  (D = 12 alone, without the re-cast, left 26-133 inconsistent
+#: rays per 100k and volume errors of 5e-5..2e-4.)
+MASSPROPS_REFINED_DEPTH = 12
+
+#: The full chip depth for the rays MASSPROPS_REFINED_DEPTH leaves in doubt (the
+#: paper's D for L = 24).
+MASSPROPS_REPAIR_DEPTH = 21
 
 #: |n . d| below this counts as this in the per-crossing t error bounds (error/|n . d|);
 #: the bound is capped by the crossing's certified bracket anyway.
