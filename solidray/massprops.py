@@ -926,6 +926,22 @@ def _gauss(n):
     return 0.5 * (x + 1.0), 0.5 * w
 
 
+def _hidden_share(gx) -> float:
+    """Largest share of a leaf that a region free of its value rays can cover.
+
+    The value rays of a leaf are its four children's Gauss points ``gx`` (in [0, 1] of a
+    child), so along each axis of the leaf they lie in rows at ``(k + gx) / 2``, k = 0, 1.
+    A convex region that holds none of them fits between two neighbouring rows (or between
+    the first row and the leaf's edge): it is at most the widest such gap times the leaf's
+    length, i.e. this fraction of the leaf's area.  For 3 points the widest gap is within
+    a child, ``(0.5 - 0.1127) / 2 = 0.194`` of the leaf.  (A non-convex hidden structure,
+    such as a thin curved slot between the rays, can exceed it.)
+    """
+    rows = np.sort(np.concatenate([np.asarray(gx) / 2.0, (1.0 + np.asarray(gx)) / 2.0]))
+    gaps = np.diff(np.concatenate([[0.0], rows, [1.0]]))
+    return float(gaps.max())
+
+
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True) -> QuadratureResult:
@@ -965,6 +981,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     fixed = np.zeros(10) if fixed_errors is None else np.abs(np.asarray(fixed_errors, float))
     child_factor = tolerances.MASSPROPS_CHILD_ERROR_FACTOR
     gx, gw = _gauss(n)
+    hidden_share = _hidden_share(gx)
     px = np.repeat(gx, n)
     py = np.tile(gx, n)
     pw = np.repeat(gw, n) * np.tile(gw, n)
@@ -1151,7 +1168,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         can = lv + 2 <= max_level
         hidden, charge = _hidden_structure(
             leaf_cell, leaf_kids, lv, cat(ci_l), cat(cj_l), cat(sigf_l), cat(csig_l),
-            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny)
+            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share)
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
         s = (leaf_err_all / scale).max(axis=1)
@@ -1225,14 +1242,14 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
 
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
-                      kmul, frame, span, nx, ny):
+                      kmul, frame, span, nx, ny, share):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
     The quadrature cannot see a feature none of its rays cross, so such a leaf's estimate
     says nothing about it: a hole that only a corner ray, or only a finer neighbour's ray
     on the shared edge, passes through; a silhouette that clips a cell between its rays.
-    The leaf is charged ``MASSPROPS_HIDDEN_AREA_SHARE`` of its area (the most a convex
+    The leaf is charged ``share`` of its area (:func:`_hidden_share`: the most a convex
     region free of value rays covers) times, per ray sum T_k, the smallest difference
     between such a probe ray's T_k and any value ray's (what the unseen structure changes
     the chord by, at least there), with the moment weights at the cell's largest |a|, |b|;
@@ -1254,6 +1271,8 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
         The finest grid's level and the key multiplier (key = gi * kmul + gj).
     frame, span, nx, ny
         The plane and its base grid.
+    share : float
+        Share of a leaf's area charged (:func:`_hidden_share`).
 
     Returns
     -------
@@ -1342,7 +1361,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
             dT[leaf] = worst
             hidden[leaf] = True
     if hidden.any():
-        area = ha * hb * tolerances.MASSPROPS_HIDDEN_AREA_SHARE
+        area = ha * hb * share
         charge[hidden] = _bound_rows(amax[hidden], bmax[hidden], dT[hidden]) * area[hidden, None]
     return hidden, charge
 

@@ -231,10 +231,3 @@ MASSPROPS_MODEL_DET_MIN = 1e-4
 #: tolerance): a cell with a ray that crosses more faces is left to subdivision.
 MASSPROPS_MODEL_MAX_CROSSINGS = 16
 
-#: A leaf whose value rays miss a structure that a corner or boundary ray sees is charged
-#: this share of its area times the chord difference.  The value rays of a leaf are its
-#: children's 3 x 3 Gauss points (at 0.113, 0.5, 0.887 of each child): a convex region
-#: that holds none of them lies in one of the gaps between Gauss rows, 0.225 of a child
-#: wide and the leaf long, i.e. at most ~0.11 of the leaf; 1/8 covers it.  (A non-convex
-#: hidden structure, e.g. a thin curved slot between the rays, can exceed it.)
-MASSPROPS_HIDDEN_AREA_SHARE = 0.125

@@ -11,14 +11,15 @@ and the children are searched near-first.
 Datapath and rounding model
 ---------------------------
 The host prescales each ray/patch pair (:func:`_chip.prescale`): the control points are
-moved into the chip's frame (world axes, or the ray's own orthonormal frame), the origin
+moved into the chip's frame (world axes, or the ray's own orthonormal frame turned about
+the ray to fit the patch, :func:`_chip.align_frame`), the origin
 goes to the patch's minimum box corner, a power of two ``s`` brings the largest extent into
 [1/2, 1), and each coordinate becomes an L-bit unsigned fixed-point number.  The software
 datapath keeps ``G = 48 - L`` guard bits below those L bits, so values are integers in
 units of ``2**-(L+G)`` of the scaled box (a *grid unit*; ``unit`` grid units per world
 length).  Five roundings happen, each bounded:
 
-1. Frame change, in float64: ``|p_computed - p_exact| <= gamma_8 ||P - o||_1`` per
+1. Frame change, in float64: ``|p_computed - p_exact| <= gamma_12 ||P - o||_1`` per
    coordinate, ``pre`` grid units (rounded up, plus one).
 2. Quantization rounds *down*: ``0 <= exact - q < 2**G``.
 3. Subdivision: every halving ``(a + b) >> 1`` truncates.  In one curve split the three

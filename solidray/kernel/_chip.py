@@ -58,6 +58,57 @@ def ray_frame(dirs, r, frame):
 
 
 @njit(**INLINE)
+def align_frame(cps, k, frame):
+    """Turn a ray frame's e1, e2 about the ray to fit patch ``k``'s projection.
+
+    In the ray's frame the chip's boxes are rectangles around the projected control
+    points, so their axes decide how loosely the rectangles fit: a patch seen at a slant
+    projects to a skewed parallelogram, whose rectangles in a badly turned frame overlap
+    their neighbours' and return many results per crossing.  Of the two frames with e1
+    along a projected side of the patch's corner parallelogram (the sides u and v, from
+    the corner differences), the one whose rectangle around that parallelogram is
+    smaller is taken; for a degenerate projection the frame stays as it is.
+
+    Parameters
+    ----------
+    cps : (P, 4, 4, 3) float
+    frame : (3, 3) float
+        Rows e1, e2, d; e1 and e2 are replaced (still right-handed, orthonormal).
+    """
+    # Projected sides of the corner parallelogram, in (e1, e2)
+    ux = 0.0
+    uy = 0.0
+    vx = 0.0
+    vy = 0.0
+    for c in range(3):
+        du = (cps[k, 3, 0, c] - cps[k, 0, 0, c]) + (cps[k, 3, 3, c] - cps[k, 0, 3, c])
+        dv = (cps[k, 0, 3, c] - cps[k, 0, 0, c]) + (cps[k, 3, 3, c] - cps[k, 3, 0, c])
+        ux += frame[0, c] * du
+        uy += frame[1, c] * du
+        vx += frame[0, c] * dv
+        vy += frame[1, c] * dv
+    lu = math.sqrt(ux * ux + uy * uy)
+    lv = math.sqrt(vx * vx + vy * vy)
+    cross = abs(ux * vy - uy * vx)
+    if not (lu > 0.0 and lv > 0.0 and cross > 0.0):
+        return
+    # Rectangle areas with e1 along u, and along v
+    area_u = (lu + abs(ux * vx + uy * vy) / lu) * cross / lu
+    area_v = (lv + abs(ux * vx + uy * vy) / lv) * cross / lv
+    if area_u <= area_v:
+        c0 = ux / lu
+        s0 = uy / lu
+    else:
+        c0 = vx / lv
+        s0 = vy / lv
+    for c in range(3):
+        e1 = c0 * frame[0, c] + s0 * frame[1, c]
+        e2 = c0 * frame[1, c] - s0 * frame[0, c]
+        frame[0, c] = e1
+        frame[1, c] = e2
+
+
+@njit(**INLINE)
 def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
 
@@ -149,11 +200,14 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
             q[2, i, j] = np.int64(np.floor((p[i, j, 2] - m2) * scale_l)) * one_g
     unit = math.ldexp(scale_l, guard)
     # Error of the frame change: r = cp - o (1 rounding), 3 products and 2 sums (gamma_3
-    # on |f||r|), the shift by m (1 rounding) and the frame's own non-orthogonality,
-    # itself a few ulps of each entry: gamma_8 * ||cp - o||_1 covers all of them.
+    # on |f||r|), the shift by m (1 rounding) and the frame's own non-orthogonality to
+    # the ray (which the chip takes as exactly its third axis): a few ulps of each entry
+    # from the orthonormal basis, and 2 more from align_frame's turn, each moving the ray
+    # by that much of its length to the patch, at most ||cp - o||_1:
+    # gamma_12 * ||cp - o||_1 covers all of them.
     u = 2.0 ** -53
-    g8 = 8.0 * u / (1.0 - 8.0 * u)
-    pre = np.ceil(g8 * far * unit) + 1.0
+    g12 = 12.0 * u / (1.0 - 12.0 * u)
+    pre = np.ceil(g12 * far * unit) + 1.0
     return unit, pre
 
 
@@ -718,6 +772,7 @@ def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p,
                 frame[a, b] = 1.0 if a == b else 0.0
     else:
         ray_frame(dirs, r, frame)
+        align_frame(cps, k, frame)
     unit, pre = prescale(cps, k, origins, r, frame, bits, guard, q, p, m)
     w0 = dirs[r, 0]
     w1 = dirs[r, 1]
