@@ -2,10 +2,10 @@
 solids against the divergence theorem (written here, independent of solidray), STEP models
 against OCCT, the error estimate against the actual error, determinism, and the CLI.
 
-Budget: at the default tolerance 1e-6 the models whose runs take up to ~15 s are compared
-with OCCT here; the slower ones that meet the targets run with ``SOLIDRAY_SLOW_TESTS=1``,
-and those that do not are strict xfails with the figures measured by ``python
-bench/massprops.py``.  The other model comparisons run at a coarse tolerance where the
+Budget: at the default tolerance 1e-6 every model that meets the targets is compared with
+OCCT here (3-7 s each); a model too slow for the suite would be listed in
+``DEFAULT_SLOW`` and run with ``SOLIDRAY_SLOW_TESTS=1``; those that do not meet them are
+strict xfails with the figures measured by ``python bench/massprops.py``.  The other model comparisons run at a coarse tolerance where the
 estimate must still bound the error.
 """
 from __future__ import annotations
@@ -296,28 +296,22 @@ def test_model_coarse_against_occt(name):
 
 
 # Default tolerance 1e-6, default ray budget (300k rays per solid).  Measured with
-# `python bench/massprops.py --tolerances 1e-4,1e-6` (2-core machine, shared): no
-# model's estimate reaches 1e-6 within the budget except cone, but the actual errors meet
-# the targets on 14 of the 16 models (vase against its corrected reference: see
-# models/make_models.py PLAIN_GAUSS), and every estimate bounds its error.  The models
-# that do so in ~15 s run here.  Those that meet the targets more slowly run only with
-# SOLIDRAY_SLOW_TESTS=1 (a skip, not an xfail: they are expected to pass); those that do
-# not meet them are strict xfails, with the measured figures.
-DEFAULT_FAST = ["bspline_block", "cone", "far_from_origin", "filleted_bracket", "huge_sphere",
-                "nurbs_sphere", "shelled_box", "sphere", "torus", "vase"]
-DEFAULT_SLOW = {
-    "assembly_two": "meets the targets (volume 6.1e-8, inertia 1.7e-7) but takes ~65 s (2 solids)",
-    "box_with_holes": "meets the targets (volume 9.5e-8, estimate 5.4e-6) in ~17 s",
-    "cylinder": "meets the targets (volume 2.1e-7, estimate 6.2e-6) in ~35 s",
-    "tiny_part": "meets the targets (volume 2.8e-7, estimate 8.3e-6) in ~26 s",
-}
+# `python bench/massprops.py --tolerances 1e-4,1e-6` (2-core machine): 3-7 s per model;
+# no model's estimate reaches 1e-6 within the budget except cone, but the actual errors
+# meet the targets on 14 of the 16 models (vase against its corrected reference: see
+# models/make_models.py PLAIN_GAUSS), and every estimate bounds its error.  Those run
+# here; those that do not meet them are strict xfails, with the measured figures.
+DEFAULT_FAST = ["assembly_two", "box_with_holes", "bspline_block", "cone", "cylinder",
+                "far_from_origin", "filleted_bracket", "huge_sphere", "nurbs_sphere",
+                "shelled_box", "sphere", "tiny_part", "torus", "vase"]
+DEFAULT_SLOW = {}
 _MEASURED = {
     "loft": "inertia error 3.5e-5 (> 1e-5) against reference.json whatever the rays; the "
             "reference is what is off: trimesh on OCCT's tessellations at 1e-3, 3e-4, 1e-4 mm "
             "converges to solidray's values (Ixx 4863930, 4863975, 4863994; solidray 4863997; "
             "reference 4864114; Izz 2607987, 2608037, 2608056; solidray 2608062, reference "
             "2608192), and OCCT's plain Gauss variant is further off (volume 3.7e-4)",
-    "plate_many_holes": "volume error 2.4e-6 at 304k rays, estimate 7.0e-5 (not converged)",
+    "plate_many_holes": "volume error 2.3e-6 at 304k rays, estimate 8.2e-5 (not converged)",
 }
 
 
