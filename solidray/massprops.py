@@ -926,20 +926,28 @@ def _gauss(n):
     return 0.5 * (x + 1.0), 0.5 * w
 
 
-def _hidden_share(gx) -> float:
-    """Largest share of a leaf that a region free of its value rays can cover.
+def _hidden_share(gx):
+    """Largest shares of a leaf that a region free of its value rays, but holding a probe
+    ray, can cover: (probe at a child's corner, probe anywhere on the leaf's boundary).
 
     The value rays of a leaf are its four children's Gauss points ``gx`` (in [0, 1] of a
     child), so along each axis of the leaf they lie in rows at ``(k + gx) / 2``, k = 0, 1.
-    A convex region that holds none of them fits between two neighbouring rows (or between
-    the first row and the leaf's edge): it is at most the widest such gap times the leaf's
-    length, i.e. this fraction of the leaf's area.  For 3 points the widest gap is within
-    a child, ``(0.5 - 0.1127) / 2 = 0.194`` of the leaf.  (A non-convex hidden structure,
-    such as a thin curved slot between the rays, can exceed it.)
+    A convex region that holds none of them, but holds the probe that saw it, lies between
+    two neighbouring rows (or between a row and the leaf's edge) that the probe lies
+    between: at most that gap times the leaf's length.  The children's corners lie on the
+    lines 0, 1/2 and 1, inside the edge strips and the gap between the two children, so
+    the first share is the wider of those (3 points: ``(1 - 0.8873 + 0.1127) / 2 = 0.113``
+    of the leaf); a finer neighbour's ray can sit on the boundary beside any gap, so the
+    second is the widest gap, which lies within a child (``(0.5 - 0.1127) / 2 = 0.194``).
+    (A non-convex hidden structure, such as a thin curved slot between the rays, can
+    exceed them.)
     """
-    rows = np.sort(np.concatenate([np.asarray(gx) / 2.0, (1.0 + np.asarray(gx)) / 2.0]))
+    g = np.asarray(gx, float)
+    rows = np.sort(np.concatenate([g / 2.0, (1.0 + g) / 2.0]))
     gaps = np.diff(np.concatenate([[0.0], rows, [1.0]]))
-    return float(gaps.max())
+    edge = g.min() / 2.0
+    between = (1.0 - g.max() + g.min()) / 2.0
+    return float(max(edge, between)), float(gaps.max())
 
 
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
@@ -981,7 +989,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     fixed = np.zeros(10) if fixed_errors is None else np.abs(np.asarray(fixed_errors, float))
     child_factor = tolerances.MASSPROPS_CHILD_ERROR_FACTOR
     gx, gw = _gauss(n)
-    hidden_share = _hidden_share(gx)
+    hidden_share = _hidden_share(gx)  # (children's corner probes, boundary probes)
     px = np.repeat(gx, n)
     py = np.tile(gx, n)
     pw = np.repeat(gw, n) * np.tile(gw, n)
@@ -1250,7 +1258,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     says nothing about it: a hole that only a corner ray, or only a finer neighbour's ray
     on the shared edge, passes through; a silhouette that clips a cell between its rays.
     The leaf is charged ``share`` of its area (:func:`_hidden_share`: the most a convex
-    region free of value rays covers) times, per ray sum T_k, the smallest difference
+    region free of value rays, holding the probe, covers) times, per ray sum T_k, the smallest difference
     between such a probe ray's T_k and any value ray's (what the unseen structure changes
     the chord by, at least there), with the moment weights at the cell's largest |a|, |b|;
     the greedy refinement then splits it if that matters.
@@ -1271,8 +1279,9 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
         The finest grid's level and the key multiplier (key = gi * kmul + gj).
     frame, span, nx, ny
         The plane and its base grid.
-    share : float
-        Share of a leaf's area charged (:func:`_hidden_share`).
+    share : (2,) float
+        Shares of a leaf's area charged when a child's corner ray, or only a boundary ray,
+        sees the structure (:func:`_hidden_share`).
 
     Returns
     -------
@@ -1282,6 +1291,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     m = cells.shape[0]
     charge = np.zeros((m, 10))
     hidden = np.zeros(m, bool)
+    frac = np.zeros(m)      # share of the leaf's area charged
     if m == 0:
         return hidden, charge
     ha = span[0] / (nx * 2.0 ** lvl)
@@ -1316,6 +1326,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
             diff[seen[ii]] = 0.0
             dT[st + ii] = diff.max(axis=1)
             hidden[st + ii] = True
+            frac[st + ii] = share[0]
     # boundary rays of value-uniform leaves
     vals0 = sigf[kids[:, 0], 0]
     allv = sigf[kids].reshape(m, -1)
@@ -1360,8 +1371,9 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
                         worst = np.maximum(worst, np.abs(corner_T[int(key)] - vT).min(axis=0))
             dT[leaf] = worst
             hidden[leaf] = True
+            frac[leaf] = share[1]
     if hidden.any():
-        area = ha * hb * share
+        area = ha * hb * frac
         charge[hidden] = _bound_rows(amax[hidden], bmax[hidden], dT[hidden]) * area[hidden, None]
     return hidden, charge
 
