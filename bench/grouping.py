@@ -87,9 +87,11 @@ class ReplayHits:
 
 def bits_equal(a, b):
     """Same dtype, shape and bits (NaN included) of every field of two Spans."""
-    for f in grouping.Spans.__dataclass_fields__:
+    def common(x, y):   # the fields both versions have (newer ones add some)
+        return [f for f in x.__dataclass_fields__ if f in y.__dataclass_fields__]
+    for f in common(a, b):
         x, y = getattr(a, f), getattr(b, f)
-        pairs = ([(getattr(x, g), getattr(y, g)) for g in grouping.Crossings.__dataclass_fields__]
+        pairs = ([(getattr(x, g), getattr(y, g)) for g in common(x, y)]
                  if f == "crossings" else [(x, y)])
         for p, q in pairs:
             p, q = np.asarray(p), np.asarray(q)

@@ -22,7 +22,9 @@ whose normals are perpendicular to it.  The steps (each a small function below):
    count at the origin is minus the sum of the nets; it must stay 0 or 1 throughout, and
    be 0 at an origin outside the solid's box.  Spans are where it is 1.  A ray that breaks
    this is *inconsistent*: it is re-cast from a nudged origin (``repair``) and reported,
-   never integrated silently.
+   never integrated silently.  Given a deeper ``repair_config``, the inconsistent rays
+   and those whose crossings a shallow chip may have merged (a touch, a *folded*
+   crossing, an unpolished one) are first cast again with it.
 """
 from __future__ import annotations
 
@@ -116,14 +118,15 @@ class Spans:
         Rays found inconsistent in the first cast (repaired ones included).
     deepened : int
         Consistent rays re-cast with ``repair_config`` because a crossing was a touch,
-        folded or not polished (:class:`Crossings`).
+        folded or not polished (:class:`Crossings`); one that no re-cast resolves keeps
+        its first cast.
     nudge : (R, 3) float
         Offset added to each ray's origin by the repair (zero for most rays).
     crossings : Crossings
         Of the consistent casts.
     n_rays, n_solids : int
     hits : int
-        Result subpatches the chip reported (all casts).
+        Result subpatches the chip reported in the first cast.
     reduced : int
         Ray/patch pairs searched again shallower because of too many results.
     """
@@ -976,8 +979,9 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     gn = _outward_normals(cp_all, fp, sign[fp], gu, gv,
                           np.ascontiguousarray(hits.normal[first[g_first]], dtype=np.float64),
                           tolerances.DEGENERATE_NORMAL_REL)
-    polished = np.ones(g_first.shape[0], bool)
-    np.logical_and.at(polished, group[group >= 0], done[group >= 0])
+    kept = group >= 0
+    polished = np.bincount(group[kept], weights=~done[kept],
+                           minlength=g_first.shape[0]) == 0
     folded = _folded(sign, h_ray, h_patch,
                      np.ascontiguousarray(hits.normal, dtype=np.float64), d, group[inter_of],
                      g_first.shape[0])
@@ -1066,7 +1070,8 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
         outside a solid's box is outside it; inside the box the count at the origin
         follows from the crossings.
     repair : bool
-        Re-cast inconsistent rays from nudged origins (twice at most).
+        Re-cast inconsistent rays from nudged origins (``REPAIR_ATTEMPTS`` times at most,
+        after the ``repair_config`` cast if any).
     repair_config : KernelConfig, optional
         With ``repair``, first re-cast with this configuration, from their own origins, the
         rays that are inconsistent and those with a touch, a folded or (``refine``) an
@@ -1152,8 +1157,18 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
                                       for f in Crossings.__dataclass_fields__)))
             nudge[todo[good]] = off[good]
             repaired += int(np.isin(todo[good], broken).sum())
-            b_ray, b_solid, b_code = todo[br2], bs2, bc2
             todo = todo[np.unique(br2)] if br2.size else todo[:0]
+        # Rays that were consistent and only suspect keep their first cast if no re-cast
+        # resolved them; the others still broken are reported with their first cast's
+        # reasons
+        back = np.setdiff1d(todo, broken)
+        if back.size:
+            sb = np.isin(s_ray, back)
+            parts.append((s_ray[sb], s_solid[sb], s_in[sb], s_out[sb]))
+            cb = np.isin(cr.ray, back)
+            cparts.append(Crossings(*(getattr(cr, f)[cb] for f in Crossings.__dataclass_fields__)))
+        still = np.isin(b_ray, todo)
+        b_ray, b_solid, b_code = b_ray[still], b_solid[still], b_code[still]
     ray = np.concatenate([p[0] for p in parts])
     solid = np.concatenate([p[1] for p in parts])
     t_in = np.concatenate([p[2] for p in parts])

@@ -214,9 +214,13 @@ def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None
 
 
 def repair_config(config: KernelConfig) -> KernelConfig | None:
-    """The deeper chip that re-casts the rays ``config`` leaves inconsistent.
+    """The deeper chip that re-casts the rays ``config`` leaves in doubt.
 
-    ``MASSPROPS_REPAIR_DEPTH`` (capped at ``2 L``), or None when ``config`` is as deep.
+    Those are the inconsistent rays and the rays with a touch, a folded or an unpolished
+    crossing (:func:`solidray.grouping.spans`' ``repair_config``).  Used when
+    :func:`mass_properties` chooses the chip itself (no ``config``) and refines.
+    Returns ``MASSPROPS_REPAIR_DEPTH`` (capped at ``2 L``), or None when ``config`` is as
+    deep.
     """
     depth = min(tolerances.MASSPROPS_REPAIR_DEPTH, 2 * config.bits)
     if config.max_depth >= depth:

@@ -337,3 +337,47 @@ def test_compiled_reductions_and_orders_match_numpy():
     assert np.array_equal(order, np.lexsort((t_in, patch, ray)))
     s = order
     assert np.array_equal(g._lexsort3(ray[s], patch[s], t_in[s]), np.arange(n))
+
+
+# ---------------------------------------------------------------------------------------
+# A shallow chip with a deep re-cast of the rays in doubt
+
+
+def test_shallow_chip_with_deep_recast_matches_full_depth():
+    from solidray.kernel import KernelConfig
+    P = torus()
+    rng = np.random.default_rng(21)
+    d = np.array([0.29, 0.25, 0.92])
+    d /= np.linalg.norm(d)
+    # rays across the whole torus, half of them crowded near its outer silhouette
+    e1 = np.cross(d, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    a = rng.uniform(-3.0, 3.0, 4000)
+    b = rng.uniform(-3.0, 3.0, 4000)
+    ang = rng.uniform(0.0, 2.0 * np.pi, 4000)
+    rad = 2.75 + rng.normal(0.0, 0.05, 4000)
+    a[:2000], b[:2000] = (rad * np.cos(ang))[:2000], (rad * np.sin(ang))[:2000]
+    o = a[:, None] * e1 + b[:, None] * e2 - 10.0 * d
+    D = np.tile(d, (4000, 1))
+    full = spans(P, o, D, KernelConfig(max_depth=21))
+    plain = spans(P, o, D, KernelConfig(max_depth=8), repair=False)
+    deep = spans(P, o, D, KernelConfig(max_depth=8), repair_config=KernelConfig(max_depth=21))
+    assert deep.deepened > 0 or deep.detected > 0          # the re-cast path is exercised
+    assert deep.repaired + len(np.unique(deep.inconsistent)) == deep.detected
+    assert len(np.unique(full.inconsistent)) == 0 and len(np.unique(deep.inconsistent)) == 0
+    Lf, Ld, Lp = span_chord(full, 4000), span_chord(deep, 4000), span_chord(plain, 4000)
+    np.testing.assert_allclose(Ld, Lf, rtol=0, atol=1e-9)
+    # the crossings that sent rays to the deep chip are flagged in the shallow cast
+    cr = plain.crossings
+    flagged = np.unique(cr.ray[(cr.kind == 0) | cr.folded | ~cr.polished])
+    assert np.setdiff1d(np.flatnonzero(np.abs(Lp - Lf) > 1e-9), np.concatenate(
+        [flagged, np.unique(plain.inconsistent)])).size == 0
+
+
+def test_repair_config_must_be_all_mode():
+    from solidray.kernel import KernelConfig
+    o = np.array([[0.5, 0.5, -1.0]])
+    d = np.array([[0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match="all-intersections"):
+        spans(cube(), o, d, repair_config=KernelConfig(max_depth=21, mode="nearest"))

@@ -492,3 +492,63 @@ def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(h.nodes, counts[:, 0])
     np.testing.assert_array_equal(h.reduced, counts[:, 3])
+
+
+# ---------------------------------------------------------------------------------------
+# The ray frame turned to fit the patch
+
+
+def test_align_frame_turns_about_the_ray_only():
+    from solidray.kernel._chip import align_frame, ray_frame
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        F = np.empty((3, 3))
+        ray_frame(d[None], 0, F)
+        cps = rng.normal(size=(1, 4, 4, 3))
+        align_frame(cps, 0, F)
+        assert np.array_equal(F[2], d)                        # the ray stays the third axis
+        np.testing.assert_allclose(F @ F.T, np.eye(3), atol=1e-14)
+        assert np.linalg.det(F) > 0                          # right-handed
+        # e1 lies along a projected side of the corner parallelogram (u or v)
+        P = cps[0]
+        sides = [(P[3, 0] - P[0, 0]) + (P[3, 3] - P[0, 3]), (P[0, 3] - P[0, 0]) + (P[3, 3] - P[3, 0])]
+        proj = [s - (s @ d) * d for s in sides]
+        along = [np.linalg.norm(np.cross(F[0], p)) / np.linalg.norm(p) for p in proj]
+        assert min(along) < 1e-12
+    # a patch whose projection is degenerate leaves the frame as it was
+    F = np.empty((3, 3))
+    d = np.array([0.3, -0.4, 0.5])
+    d /= np.linalg.norm(d)
+    ray_frame(d[None], 0, F)
+    F0 = F.copy()
+    align_frame(np.ones((1, 4, 4, 3)), 0, F)
+    assert np.array_equal(F, F0)
+
+
+def test_frame_turn_keeps_slanted_planar_hits():
+    # A flat patch seen at 80 degrees from its normal, rays along z: every true
+    # intersection is in some result, and the turned rectangles keep the results few
+    rng = np.random.default_rng(12)
+    c, s = np.cos(np.radians(80.0)), np.sin(np.radians(80.0))
+    u_axis = np.array([1.0, 0.0, 0.0])
+    v_axis = np.array([0.0, c, s])              # the patch plane's normal is 80 deg from z
+    R = random_rotation(rng)[:, :]
+    R = R if np.linalg.det(R) > 0 else -R
+    g = np.linspace(0.0, 1.0, 4)
+    P = (g[:, None, None] * u_axis + g[None, :, None] * v_axis) @ R.T
+    d = np.array([0.0, 0.0, 1.0]) @ R.T
+    uv = rng.uniform(0.05, 0.95, size=(300, 2))
+    pts = uv[:, :1] * (u_axis @ R.T) + uv[:, 1:] * (v_axis @ R.T)
+    o = pts - 3.0 * d
+    D = np.tile(d, (300, 1))
+    h = all_hits(P[None], o, D, KernelConfig(max_depth=12))
+    for k in range(300):
+        m = h.ray == k
+        assert m.any()
+        inside = ((h.u0[m] <= uv[k, 0] + 1e-12) & (uv[k, 0] <= h.u1[m] + 1e-12)
+                  & (h.v0[m] <= uv[k, 1] + 1e-12) & (uv[k, 1] <= h.v1[m] + 1e-12)
+                  & (h.t_in[m] <= 3.0 + 1e-9) & (3.0 - 1e-9 <= h.t_out[m]))
+        assert inside.any()
+    assert len(h.ray) / 300 < 3.0

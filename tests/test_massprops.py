@@ -417,3 +417,25 @@ def test_cli_bad_files(commands, bad, capsys):
     else:
         assert rc == 2
         assert len(err.splitlines()) == 1 and err.startswith("solidray massprops: error:")
+
+
+# ---------------------------------------------------------------------------------------
+# Derived constants and the chip's depth
+
+
+def test_hidden_share_from_the_gauss_rule():
+    from solidray.massprops import _gauss, _hidden_share
+    x = 0.5 - math.sqrt(0.15)                  # 3-point Gauss-Legendre on [0, 1]: 0.1127
+    corner, boundary = _hidden_share(_gauss(3)[0])
+    assert corner == pytest.approx(x)          # the gap between the children: (1 - (1-x) + x) / 2
+    assert boundary == pytest.approx((0.5 - x) / 2)     # the widest gap, within a child
+
+
+def test_repair_config_only_below_full_depth():
+    from solidray.kernel import KernelConfig
+    from solidray.massprops import kernel_config, repair_config
+    assert repair_config(KernelConfig(max_depth=21)) is None
+    assert repair_config(KernelConfig(max_depth=12)).max_depth == 21
+    assert repair_config(KernelConfig(bits=8, max_depth=5)).max_depth == 16
+    shallow = kernel_config(1e-6)
+    assert shallow.max_depth < 21 and repair_config(shallow).bits == shallow.bits

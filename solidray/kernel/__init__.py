@@ -19,7 +19,7 @@ datapath keeps ``G = 48 - L`` guard bits below those L bits, so values are integ
 units of ``2**-(L+G)`` of the scaled box (a *grid unit*; ``unit`` grid units per world
 length).  Five roundings happen, each bounded:
 
-1. Frame change, in float64: ``|p_computed - p_exact| <= gamma_12 ||P - o||_1`` per
+1. Frame change, in float64: ``|p_computed - p_exact| <= (gamma_5 + skew) ||P - o||_1`` per
    coordinate, ``pre`` grid units (rounded up, plus one).
 2. Quantization rounds *down*: ``0 <= exact - q < 2**G``.
 3. Subdivision: every halving ``(a + b) >> 1`` truncates.  In one curve split the three

@@ -109,7 +109,7 @@ def align_frame(cps, k, frame):
 
 
 @njit(**INLINE)
-def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
+def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
 
     Arrays are passed whole with an index rather than as rows: a row view costs a pair of
@@ -124,6 +124,9 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
         corner shift.
     frame : (3, 3) float
         Rows are the chip's axes in world coordinates (identity for the world frame).
+    skew : float
+        Bound on how far the ray leaves the frame's third axis per unit length (the ray
+        frame's ``|e1 . d|, |e2 . d|``; 0 in the world frame, where the ray is not an axis).
     bits, guard : int
         L and G; the grid unit is ``2**-(L+G)`` of the power-of-two scaled box.
     q : (3, 4, 4) int64
@@ -200,14 +203,13 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m):
             q[2, i, j] = np.int64(np.floor((p[i, j, 2] - m2) * scale_l)) * one_g
     unit = math.ldexp(scale_l, guard)
     # Error of the frame change: r = cp - o (1 rounding), 3 products and 2 sums (gamma_3
-    # on |f||r|), the shift by m (1 rounding) and the frame's own non-orthogonality to
-    # the ray (which the chip takes as exactly its third axis): a few ulps of each entry
-    # from the orthonormal basis, and 2 more from align_frame's turn, each moving the ray
-    # by that much of its length to the patch, at most ||cp - o||_1:
-    # gamma_12 * ||cp - o||_1 covers all of them.
+    # on |f||r|) and the shift by m (1 rounding): gamma_5 * ||cp - o||_1.  And in the ray
+    # frame the chip takes the ray as exactly the third axis, while the computed axes are
+    # orthogonal to it only to within ``skew``: over its length to the patch, at most
+    # ||cp - o||_1, the ray strays from that axis by at most skew * ||cp - o||_1.
     u = 2.0 ** -53
-    g12 = 12.0 * u / (1.0 - 12.0 * u)
-    pre = np.ceil(g12 * far * unit) + 1.0
+    g5 = 5.0 * u / (1.0 - 5.0 * u)
+    pre = np.ceil((g5 + skew) * far * unit) + 1.0
     return unit, pre
 
 
@@ -770,10 +772,18 @@ def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p,
         for a in range(3):
             for b in range(3):
                 frame[a, b] = 1.0 if a == b else 0.0
+        skew = 0.0
     else:
         ray_frame(dirs, r, frame)
         align_frame(cps, k, frame)
-    unit, pre = prescale(cps, k, origins, r, frame, bits, guard, q, p, m)
+        # How far the computed e1, e2 are from orthogonal to the ray: the products as
+        # computed, plus their own rounding (gamma_3 |e| |d|, under 4 u for unit rows)
+        s1 = abs(frame[0, 0] * dirs[r, 0] + frame[0, 1] * dirs[r, 1]
+                 + frame[0, 2] * dirs[r, 2])
+        s2 = abs(frame[1, 0] * dirs[r, 0] + frame[1, 1] * dirs[r, 1]
+                 + frame[1, 2] * dirs[r, 2])
+        skew = max(s1, s2) + 4.0 * 2.0 ** -53
+    unit, pre = prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew)
     w0 = dirs[r, 0]
     w1 = dirs[r, 1]
     w2 = dirs[r, 2]
