@@ -49,9 +49,10 @@ def _peer(model, index, deflection, ref, diag, angular=0.1):
             "estimate_volume": float("nan"), "rays": 0}
 
 
-def convergence_rows(model, tolerances=(1e-1, 3e-2, 1e-2, 3e-3, 1e-3, 3e-4, 1e-4),
+def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6),
                      chips=((12, 9), (16, 13), (24, 12), (24, 16), (24, 21)), chip_tolerance=1e-2,
-                     deflections_rel=(1e-2, 1e-3, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6), max_seconds=60.0,
+                     deflections_rel=(1e-2, 1e-3, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7),
+                     max_seconds=60.0,
                      solid=0, progress=None):
     """Rows of (method, setting, seconds, relative errors) for one solid of a model.
 
@@ -156,7 +157,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--solid", default=None, help="solid name (default: the first)")
     parser.add_argument("--max-seconds", type=_positive_float, default=60.0,
                         help="stop each sequence after a run longer than this")
-    parser.add_argument("--tolerances", default="1e-1,3e-2,1e-2,3e-3,1e-3,3e-4,1e-4",
+    parser.add_argument("--tolerances", default="1e-1,1e-2,1e-3,3e-4,1e-4,3e-5,1e-5,3e-6,1e-6",
                         help="comma-separated solidray tolerances")
 
 

@@ -439,3 +439,23 @@ def test_repair_config_only_below_full_depth():
     assert repair_config(KernelConfig(bits=8, max_depth=5)).max_depth == 16
     shallow = kernel_config(1e-6)
     assert shallow.max_depth < 21 and repair_config(shallow).bits == shallow.bits
+
+
+def test_convergence_rows_and_outputs(tmp_path):
+    from solidray.convergence import FIELDS, convergence_rows, write_outputs
+    model = load_step(MODELS / "cylinder.step")
+    rows = convergence_rows(model, tolerances=(1e-2, 1e-3), chips=((12, 9),),
+                            deflections_rel=(1e-3, 1e-4))
+    assert [r["method"] for r in rows] == (["solidray"] * 2 + ["solidray chip"]
+                                           + ["trimesh on OCCT mesh"] * 2)
+    for r in rows:
+        assert set(r) == set(FIELDS) and r["seconds"] > 0
+        for k in ("volume", "center_of_mass", "inertia"):
+            assert 0 <= r[k] < 1e-2, (r["setting"], k)
+    for r in rows[:3]:
+        assert r["rays"] > 0 and r["estimate_volume"] >= r["volume"]
+    paths = write_outputs(rows, tmp_path, "cylinder")
+    assert sorted(os.path.basename(p) for p in paths) == ["convergence.csv", "convergence.md",
+                                                         "convergence.png"]
+    assert len((tmp_path / "convergence.csv").read_text().strip().splitlines()) == 1 + len(rows)
+    assert (tmp_path / "convergence.png").stat().st_size > 1000
