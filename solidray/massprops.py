@@ -1573,6 +1573,10 @@ class MassProperties:
     direction : (3,) float
     config : KernelConfig
     warnings : list of str
+    import_seconds : float
+    repair_config : KernelConfig or None
+        The deeper chip that re-cast the rays ``config`` left in doubt
+        (:func:`repair_config`), None if there was none.
     """
 
     solids: list
@@ -1586,6 +1590,7 @@ class MassProperties:
     config: KernelConfig | None = None
     warnings: list = field(default_factory=list)
     import_seconds: float = 0.0
+    repair_config: KernelConfig | None = None
 
     def as_dict(self) -> dict:
         return {"file": self.file, "unit": self.unit, "tolerance": self.tolerance,
@@ -1816,7 +1821,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     if progress is not None:
         progress(1.0, "done")
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
-                          DIRECTION.copy(), cfg, warnings, import_s)
+                          DIRECTION.copy(), cfg, warnings, import_s, rcfg)
 
 
 def _to_global(m, frame: RayFrame):
@@ -2034,7 +2039,9 @@ def _table(mp: MassProperties, model, ref, diag, t_import, ref_s) -> str:
     u = mp.unit
     lines = [f"{model.path}: lengths in {u} (file unit {model.file_unit}), density {mp.density:g} "
              f"(mass unit: density x {u}^3), tolerance {mp.tolerance:g}",
-             f"rays along {_fmt3(mp.direction)}; chip L={mp.config.bits}, D={mp.config.max_depth}; "
+             f"rays along {_fmt3(mp.direction)}; chip L={mp.config.bits}, D={mp.config.max_depth}"
+             + (f" (D={mp.repair_config.max_depth} for rays in doubt)" if mp.repair_config else "")
+             + "; "
              f"inertia about the centre of mass, global axes, diag int(y2+z2) dm, "
              f"off-diag -int xy dm"]
     rows = mp.solids + ([mp.total] if len(mp.solids) > 1 else [])
