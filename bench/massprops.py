@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from solidray.cad_import import load_step  # noqa: E402
 from solidray.kernel import KernelConfig  # noqa: E402
-from solidray import grouping, massprops as _mp  # noqa: E402
+from solidray import massprops as _mp  # noqa: E402
 from solidray.allhits import build_bvh  # noqa: E402
 from solidray.massprops import mass_properties  # noqa: E402
 
@@ -87,25 +87,16 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
             t_full = time.perf_counter() - t0
             chord = frame.t_hi - frame.t_lo
             for D in shallow:
-                calls = []
-                orig = grouping.spans
-
-                def counting(*a_, **kw):
-                    s = orig(*a_, **kw)
-                    calls.append(s.deepened + s.detected)
-                    return s
-                grouping.spans = counting   # make() imports it: count the re-cast rays
-                try:
-                    t0 = time.perf_counter()
-                    got = make(one, KernelConfig(max_depth=D), True, threads,
-                               KernelConfig(max_depth=full))(a, b)
-                    t_d = time.perf_counter() - t0
-                finally:
-                    grouping.spans = orig
+                t0 = time.perf_counter()
+                got = make(one, KernelConfig(max_depth=D), True, threads,
+                           KernelConfig(max_depth=full))(a, b)
+                t_d = time.perf_counter() - t0
+                # re-cast: the rays found inconsistent (repaired or not) and the suspect ones
+                recast = got.repaired + got.inconsistent + got.deepened
                 dT = np.abs(got.T[:, 0] - ref.T[:, 0]) / chord
                 label = name if len(model.solids) == 1 else f"{name}[{k}]"
                 print(f"{label:18s} {a.size:7d} {D:3d} {t_full:8.2f} {t_d:7.2f} "
-                      f"{t_full / t_d:6.2f} {sum(calls):7d} {dT.max():13.2e} "
+                      f"{t_full / t_d:6.2f} {recast:7d} {dT.max():13.2e} "
                       f"{int((dT > 1e-9).sum()):6d}", flush=True)
 
 

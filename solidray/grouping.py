@@ -96,6 +96,18 @@ class Crossings:
     def __len__(self):
         return self.ray.shape[0]
 
+    def take(self, index, rays=None) -> "Crossings":
+        """The rows ``index`` (a mask or indices); ``rays`` maps their ray numbers."""
+        out = {f: getattr(self, f)[index] for f in self.__dataclass_fields__}
+        if rays is not None:
+            out["ray"] = rays[out["ray"]]
+        return Crossings(**out)
+
+    @staticmethod
+    def concatenate(parts) -> "Crossings":
+        return Crossings(**{f: np.concatenate([getattr(c, f) for c in parts])
+                            for f in Crossings.__dataclass_fields__})
+
 
 @dataclass(frozen=True)
 class Spans:
@@ -1039,7 +1051,7 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
     cr = crossings_from_hits(hits, patches, o, d, face_contains=face_contains, refine=refine,
                              band=band)
     order = _lexsort3(cr.ray, cr.solid, cr.t)
-    cr = Crossings(*(getattr(cr, f)[order] for f in Crossings.__dataclass_fields__))
+    cr = cr.take(order)
     outside = outside_fn(cr.ray, cr.solid)
     wound = _wind(cr.ray, cr.solid, cr.t, cr.kind.astype(np.int64), outside, o.shape[0])
     return hits, cr, wound
@@ -1122,7 +1134,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     cr_keep = ~np.isin(cr.ray, drop)
     s_keep = ~np.isin(s_ray, drop)
     parts = [(s_ray[s_keep], s_solid[s_keep], s_in[s_keep], s_out[s_keep])]
-    cparts = [Crossings(*(getattr(cr, f)[cr_keep] for f in Crossings.__dataclass_fields__))]
+    cparts = [cr.take(cr_keep)]
     nudge = np.zeros_like(o)
     repaired = 0
     deepened = int(redo.size - broken.size) if deep else 0
@@ -1153,8 +1165,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
             sel = np.isin(r2, good)
             parts.append((todo[r2[sel]], so2[sel], i2[sel], x2[sel]))
             csel = np.isin(cr2.ray, good)
-            cparts.append(Crossings(*((todo[getattr(cr2, f)[csel]] if f == "ray" else getattr(cr2, f)[csel])
-                                      for f in Crossings.__dataclass_fields__)))
+            cparts.append(cr2.take(csel, rays=todo))
             nudge[todo[good]] = off[good]
             repaired += int(np.isin(todo[good], broken).sum())
             todo = todo[np.unique(br2)] if br2.size else todo[:0]
@@ -1166,7 +1177,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
             sb = np.isin(s_ray, back)
             parts.append((s_ray[sb], s_solid[sb], s_in[sb], s_out[sb]))
             cb = np.isin(cr.ray, back)
-            cparts.append(Crossings(*(getattr(cr, f)[cb] for f in Crossings.__dataclass_fields__)))
+            cparts.append(cr.take(cb))
         still = np.isin(b_ray, todo)
         b_ray, b_solid, b_code = b_ray[still], b_solid[still], b_code[still]
     ray = np.concatenate([p[0] for p in parts])
@@ -1174,9 +1185,8 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     t_in = np.concatenate([p[2] for p in parts])
     t_out = np.concatenate([p[3] for p in parts])
     order = _lexsort3(ray, solid, t_in)
-    crs = Crossings(*(np.concatenate([getattr(c, f) for c in cparts]) for f in Crossings.__dataclass_fields__))
-    corder = _lexsort3(crs.ray, crs.solid, crs.t)
-    crs = Crossings(*(getattr(crs, f)[corder] for f in Crossings.__dataclass_fields__))
+    crs = Crossings.concatenate(cparts)
+    crs = crs.take(_lexsort3(crs.ray, crs.solid, crs.t))
     reason = np.array([REASONS[c] for c in b_code], dtype=object)
     return Spans(ray=ray[order], solid=solid[order], t_enter=t_in[order], t_exit=t_out[order],
                  inconsistent=b_ray, inconsistent_solid=b_solid, reason=reason,

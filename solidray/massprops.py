@@ -821,6 +821,7 @@ class _Cast:
     crossings: int
     ncross: np.ndarray = None   # (n,) int: crossings per ray
     faces: np.ndarray = None    # (n, MASSPROPS_MODEL_MAX_CROSSINGS) int: faces crossed, in order
+    deepened: int = 0           # consistent rays re-cast by repair_config (Spans.deepened)
 
 
 def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
@@ -848,7 +849,8 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
                          sum(p.inconsistent for p in parts), sum(p.repaired for p in parts),
                          sum(p.crossings for p in parts),
                          np.concatenate([p.ncross for p in parts]),
-                         np.concatenate([p.faces for p in parts]))
+                         np.concatenate([p.faces for p in parts]),
+                         sum(p.deepened for p in parts))
         o = fr.origins(a, b)
         n = o.shape[0]
         dd = np.broadcast_to(d, o.shape)
@@ -869,7 +871,7 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
         return _Cast(T, sig, bad, bounds, int(np.unique(s.inconsistent).size), s.repaired,
                      len(cr), np.bincount(cr.ray, minlength=n).astype(np.int64),
                      _face_sequences(n, cr.ray, face_of[cr.patch],
-                                     tolerances.MASSPROPS_MODEL_MAX_CROSSINGS))
+                                     tolerances.MASSPROPS_MODEL_MAX_CROSSINGS), s.deepened)
 
     return cast
 

@@ -171,12 +171,12 @@ MASSPROPS_START_REL = 1e-2
 #: too far away; such rays are recognizable (a touch, a *folded* crossing whose results'
 #: normals face both ways along the ray, an unpolished crossing, an inconsistent count)
 #: and are cast again at MASSPROPS_REPAIR_DEPTH (grouping.spans' ``repair_config``).
-#: Measured (scratch comparison of every ray of 60k-100k-ray, 1e-6 massprops runs on the
-#: 16 models, cast at D = 21 and at D = 12 + 21): no ray's span sums differ by more than
-#: 1e-9 of the chord (before the re-cast criteria: up to 0.5 of it on 1-160 rays per
-#: model), at 1.0-2.0x less time; D = 8 and 10 cost about the same as 12 and deepen more
-#: rays, D = 14 is slower.  (D = 12 alone, without the re-cast, left 26-133 inconsistent
-#: rays per 100k and volume errors of 5e-5..2e-4.)
+#: Measured with ``python bench/massprops.py --depths`` (every ray of a 60k-ray, 1e-6 run
+#: per solid of the 16 models, cast at D = 21 and at D + the re-cast): at D = 12 no ray's
+#: span sum differs by more than 1e-9 of the chord (largest 8e-10), 0-133 rays per 60k are
+#: re-cast, and the cast takes 1.1-3.4x less time than at D = 21.  With the ray frame
+#: turned to fit each patch, D = 8 to 14 cost within ~15% of each other (D = 8 re-casts
+#: up to 2267 rays per 60k); 12 is kept.
 MASSPROPS_REFINED_DEPTH = 12
 
 #: The full chip depth for the rays MASSPROPS_REFINED_DEPTH leaves in doubt (the

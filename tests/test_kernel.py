@@ -534,7 +534,7 @@ def test_frame_turn_keeps_slanted_planar_hits():
     c, s = np.cos(np.radians(80.0)), np.sin(np.radians(80.0))
     u_axis = np.array([1.0, 0.0, 0.0])
     v_axis = np.array([0.0, c, s])              # the patch plane's normal is 80 deg from z
-    R = random_rotation(rng)[:, :]
+    R = random_rotation(rng)
     R = R if np.linalg.det(R) > 0 else -R
     g = np.linspace(0.0, 1.0, 4)
     P = (g[:, None, None] * u_axis + g[None, :, None] * v_axis) @ R.T

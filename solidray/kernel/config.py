@@ -38,9 +38,8 @@ class KernelConfig:
         axis is the ray, turned about it to fit the patch (its first axis along a projected
         side of the patch's corner parallelogram, whichever gives the smaller rectangle);
         the box test then reduces to a 2D point-in-rectangle test and is exact in
-        floating point, and the rectangles fit a slanted patch far more tightly (on a
-        grid of rays through the cylinder model, 1.0 result per crossing instead of 5.5
-        in the untuned frame).
+        floating point, and the rectangles fit a slanted patch far more tightly (fewer
+        results per crossing: ``bench/grouping.py``'s results per ray).
     max_results : int
         Most results kept for one ray/patch pair (1 to 2**20).  A ray along a curve of the
         surface (lying in a planar face, through a sphere pole) meets about 2**D result
