@@ -95,6 +95,7 @@ import math
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -103,7 +104,7 @@ from numba import njit
 from .bezier import grid_derivatives
 
 from . import tolerances
-from .allhits import build_bvh, check_patches
+from .allhits import _n_threads, build_bvh, check_patches
 from .kernel import KernelConfig
 from .patchset import PatchSet
 
@@ -371,6 +372,32 @@ def _bound_rows(a, b, D):
     """(n, 10) float: the ten integrands' bounds from per-ray (D0, D1, D2) (n, 3)."""
     aa, bb = np.abs(a), np.abs(b)
     return _moment_rows(aa, bb, D)
+
+
+@njit(cache=True, nogil=True)
+def _cell_sums(a, b, T, w, r, bound):
+    """(n / r, 10) float: per cell of ``r`` consecutive rays, the sum of ``w`` times the
+    ten integrands (:func:`_moment_rows`; with ``bound``, :func:`_bound_rows`) at plane
+    points ``a, b`` ((n,) float) for ray sums ``T`` ((n, 3) float), in ray order."""
+    k = a.shape[0] // r
+    out = np.zeros((k, 10))
+    for c in range(k):
+        for i in range(c * r, (c + 1) * r):
+            x = abs(a[i]) if bound else a[i]
+            y = abs(b[i]) if bound else b[i]
+            t0, t1, t2 = T[i, 0], T[i, 1], T[i, 2]
+            wi = w[i]
+            out[c, 0] += t0 * wi
+            out[c, 1] += (x * t0) * wi
+            out[c, 2] += (y * t0) * wi
+            out[c, 3] += t1 * wi
+            out[c, 4] += (x * x * t0) * wi
+            out[c, 5] += (y * y * t0) * wi
+            out[c, 6] += t2 * wi
+            out[c, 7] += (x * y * t0) * wi
+            out[c, 8] += (x * t1) * wi
+            out[c, 9] += (y * t1) * wi
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -836,12 +863,24 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
     cos_floor = tolerances.MASSPROPS_COS_FLOOR
 
     block = tolerances.MASSPROPS_CAST_BLOCK
+    nt = _n_threads(threads)
 
     def cast(a, b) -> _Cast:
         if a.shape[0] > block:
-            # fixed blocks bound the memory of the chip's results (grazing rays near a
-            # silhouette return many); the blocks do not depend on the thread count
-            parts = [cast(a[s:s + block], b[s:s + block]) for s in range(0, a.shape[0], block)]
+            # Fixed blocks bound the memory of the chip's results (grazing rays near a
+            # silhouette return many) and run on the threads whole, chip, grouping and
+            # Newton together; every ray's result is its own, so neither the blocks nor
+            # the thread count change a bit
+            bounds = [(s, min(s + block, a.shape[0])) for s in range(0, a.shape[0], block)]
+
+            def one(se):
+                return cast1(a[se[0]:se[1]], b[se[0]:se[1]], 1)
+
+            if nt > 1:
+                with ThreadPoolExecutor(min(nt, len(bounds))) as pool:
+                    parts = list(pool.map(one, bounds))
+            else:
+                parts = [one(se) for se in bounds]
             return _Cast(np.concatenate([p.T for p in parts]),
                          np.concatenate([p.sig for p in parts]),
                          np.concatenate([p.bad for p in parts]),
@@ -851,6 +890,9 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
                          np.concatenate([p.ncross for p in parts]),
                          np.concatenate([p.faces for p in parts]),
                          sum(p.deepened for p in parts))
+        return cast1(a, b, nt)
+
+    def cast1(a, b, threads) -> _Cast:
         o = fr.origins(a, b)
         n = o.shape[0]
         dd = np.broadcast_to(d, o.shape)
@@ -907,6 +949,10 @@ class QuadratureResult:
         The quadrature estimate's parts over the leaves: 'difference' (factor x
         |cell - children|), 'model' (kink/fold models' uncertainty), 'charge' (hidden
         structure).
+    leaf_model : (k,) int
+        Per leaf: 0 no singular model, 1 a kink model, 2 a fold model.
+    leaf_hidden : (k,) bool
+        Per leaf: charged for structure its value rays do not see.
     """
 
     moments: np.ndarray
@@ -925,6 +971,8 @@ class QuadratureResult:
     leaf_uniform: np.ndarray = None
     modelled: tuple = (0, 0, 0, 0)
     parts: dict = None
+    leaf_model: np.ndarray = None
+    leaf_hidden: np.ndarray = None
 
 
 def _gauss(n):
@@ -1067,16 +1115,15 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         res.T, res.sig, res.bad, res.bounds = (res.T[:m], res.sig[:m], res.bad[:m],
                                                res.bounds[:m])
         w = (np.outer(ha * hb, pw)).ravel()
-        rows = _moment_rows(a, b, res.T) * w[:, None]
-        Q = rows.reshape(k, n * n, 10).sum(axis=1)
+        Q = _cell_sums(a, b, np.ascontiguousarray(res.T), w, n * n, False)
         # Error integrands: 3 chip/Newton terms, then the inconsistent-ray term
         B = np.empty((k, 4, 10))
         for j in range(3):
-            B[:, j] = (_bound_rows(a, b, res.bounds[:, j]) * w[:, None]).reshape(k, n * n, 10).sum(axis=1)
-        Dbad = np.column_stack([np.full(a.shape[0], chord), np.full(a.shape[0], chord * tmax),
-                                np.full(a.shape[0], chord * tmax * tmax)])
+            B[:, j] = _cell_sums(a, b, np.ascontiguousarray(res.bounds[:, j]), w, n * n, True)
+        Dbad = np.empty((a.shape[0], 3))
+        Dbad[:] = [chord, chord * tmax, chord * tmax * tmax]
         Dbad *= res.bad[:, None]
-        B[:, 3] = (_bound_rows(a, b, Dbad) * w[:, None]).reshape(k, n * n, 10).sum(axis=1)
+        B[:, 3] = _cell_sums(a, b, Dbad, w, n * n, True)
         sig = res.sig.reshape(k, n * n)
         uni = np.all(sig == sig[:, :1], axis=1) & np.all(csig == sig[:, :1], axis=1)
         start = sum(x.shape[0] for x in lvl_l)
@@ -1123,6 +1170,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaf_sd = np.zeros((0, 10))
     leaf_unc = np.zeros((0, 10))
     leaf_same = np.zeros(0, bool)
+    leaf_kind = np.zeros(0, np.int64)
     rounds = 0
     converged = False
     deepest = 0
@@ -1176,6 +1224,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_sd = np.concatenate([leaf_sd, Qf - val])
         leaf_unc = np.concatenate([leaf_unc, unc_f])
         leaf_same = np.concatenate([leaf_same, same])
+        leaf_kind = np.concatenate([leaf_kind, model_kind])
         # Structure that no value ray sees, charged (recomputed every round: neighbours'
         # finer corner rays appear)
         lv = cat(lvl_l)[leaf_cell]
@@ -1228,6 +1277,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_cell, leaf_kids = leaf_cell[keep], leaf_kids[keep]
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
         leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
+        leaf_kind = leaf_kind[keep]
     Ball = cat(B_l)
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
@@ -1252,7 +1302,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                             leaves, leaf_val[order], leaf_err[order], leaf_sd[order],
                             leaf_same[order],
                             (counts["singular"], counts["kink"], counts["fold"],
-                             counts["hidden"]), parts)
+                             counts["hidden"]), parts, leaf_kind[order],
+                            (hidden[order] if hidden.shape[0] == order.shape[0]
+                             else np.zeros(order.shape[0], bool)))
 
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
