@@ -1,7 +1,9 @@
 """Casting many rays against many patches through the chip.
 
 :func:`all_hits` is the host of the chip: it culls patches per ray with a bounding volume
-hierarchy of the patches' control-point boxes, prescales each surviving ray/patch pair
+hierarchy of the patches' control-point boxes (and, for rays along the direction the
+hierarchy was built for, :func:`build_bvh`'s ``direction``, with the patches' control-point
+hulls projected along it, found through a grid of bins), prescales each surviving ray/patch pair
 into the chip's frame, runs the chip's search (eight pairs side by side in all mode,
 :mod:`solidray.kernel._lanes`; one at a time in nearest mode, :mod:`solidray.kernel._chip`),
 and returns every result subpatch as flat parallel arrays sorted by (ray, t_in).
@@ -12,6 +14,7 @@ same bits whatever the number of threads.
 """
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -20,8 +23,8 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import (JIT, grown, intersect_pair, inverse_direction, slab, slab_widen,
-                           workspace)
+from .kernel._chip import (INLINE, JIT, grown, intersect_pair, inverse_direction, slab,
+                           slab_widen, workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
 
@@ -182,6 +185,22 @@ class Bvh:
     start: np.ndarray
     count: np.ndarray
     order: np.ndarray
+    boxes: np.ndarray = None
+    hulls: tuple = None
+
+    def cull_arrays(self):
+        """What the compiled culling takes: the node arrays, the patch boxes (P, 2, 3), and
+        for :func:`build_bvh`'s ``direction`` (empty arrays without one) ``(direction (3,),
+        axes (2, 3), centre (3,), hull vertices (P, 17, 2), hull counts (P,), bin grid
+        origin (2,), bins per unit (2,), bins (2,) int, bin starts (B + 1,) int, binned
+        patches (K,) int)``."""
+        hulls = self.hulls
+        if hulls is None:
+            hulls = (np.zeros(3), np.zeros((2, 3)), np.zeros(3), np.zeros((0, 17, 2)),
+                     np.zeros(0, np.int64), np.zeros(2), np.zeros(2), np.zeros(2, np.int64),
+                     np.zeros(1, np.int64), np.zeros(0, np.int64))
+        return (self.lo, self.hi, self.child, self.start, self.count, self.order,
+                self.boxes) + tuple(hulls)
 
 
 @njit(**JIT)
@@ -251,50 +270,279 @@ def _build_bvh(plo, phi, leaf_size):
     return lo[:n_nodes], hi[:n_nodes], child[:n_nodes], start[:n_nodes], count[:n_nodes], order
 
 
-def build_bvh(patches) -> Bvh:
+@njit(**JIT)
+def _projected_hulls(cps, axes, centre):
+    """Per patch, the convex hull of its control points projected on the plane of
+    ``axes`` (2, 3) about ``centre`` (3,): counter-clockwise vertices (P, 17, 2) (the
+    first repeated after the last) and their counts (P,) (below 3: no hull, no culling).
+
+    Andrew's monotone chain on the 16 projected points; a point on a hull edge (or within
+    rounding of it) is dropped, which the culling's padding covers.
+    """
+    n_p = cps.shape[0]
+    out = np.zeros((n_p, 17, 2))
+    cnt = np.zeros(n_p, np.int64)
+    xy = np.empty((16, 2))
+    ch = np.empty((33, 2))
+    for k in range(n_p):
+        # Project, then sort by (x, y) (insertion sort: 16 points)
+        for i in range(4):
+            for j in range(4):
+                r0 = cps[k, i, j, 0] - centre[0]
+                r1 = cps[k, i, j, 1] - centre[1]
+                r2 = cps[k, i, j, 2] - centre[2]
+                xy[4 * i + j, 0] = axes[0, 0] * r0 + axes[0, 1] * r1 + axes[0, 2] * r2
+                xy[4 * i + j, 1] = axes[1, 0] * r0 + axes[1, 1] * r1 + axes[1, 2] * r2
+        for x in range(1, 16):
+            a0 = xy[x, 0]
+            a1 = xy[x, 1]
+            y = x
+            while y > 0 and (xy[y - 1, 0] > a0 or (xy[y - 1, 0] == a0 and xy[y - 1, 1] > a1)):
+                xy[y, 0] = xy[y - 1, 0]
+                xy[y, 1] = xy[y - 1, 1]
+                y -= 1
+            xy[y, 0] = a0
+            xy[y, 1] = a1
+        # Lower hull, then upper hull
+        m = 0
+        for half in range(2):
+            base = m
+            for x in range(16):
+                i = x if half == 0 else 15 - x
+                while m >= base + 2 and ((ch[m - 1, 0] - ch[m - 2, 0]) * (xy[i, 1] - ch[m - 2, 1])
+                                         - (ch[m - 1, 1] - ch[m - 2, 1]) * (xy[i, 0] - ch[m - 2, 0])) <= 0.0:
+                    m -= 1
+                ch[m, 0] = xy[i, 0]
+                ch[m, 1] = xy[i, 1]
+                m += 1
+            m -= 1   # the last point starts the other half
+            if half == 0:
+                base = m
+        if m >= 3:
+            for x in range(m):
+                out[k, x, 0] = ch[x, 0]
+                out[k, x, 1] = ch[x, 1]
+            out[k, m, 0] = ch[0, 0]
+            out[k, m, 1] = ch[0, 1]
+            cnt[k] = m
+    return out, cnt
+
+
+@njit(**INLINE)
+def _in_hull(hx, hn, p, pa, pb):
+    """Whether plane point (pa, pb) lies in patch p's projected hull, padded outwards by
+    16 u of the coordinates' magnitude (the rounding of both projections and of the edge
+    tests); True where the patch has no hull."""
+    m = hn[p]
+    if m < 3:
+        return True
+    big = abs(pa) + abs(pb)
+    for x in range(m):
+        big = max(big, abs(hx[p, x, 0]) + abs(hx[p, x, 1]))
+    pad = 16.0 * 2.0 ** -53 * big
+    for x in range(m):
+        ex = hx[p, x + 1, 0] - hx[p, x, 0]
+        ey = hx[p, x + 1, 1] - hx[p, x, 1]
+        cross = ex * (pb - hx[p, x, 1]) - ey * (pa - hx[p, x, 0])
+        if cross < -pad * (abs(ex) + abs(ey)):
+            return False
+    return True
+
+
+def build_bvh(patches, direction=None) -> Bvh:
     """BVH over the control-point boxes of ``patches`` ((P, 4, 4, 3) float).
 
     The box of a Bezier patch's control points contains the patch (convex hull property).
+    With ``direction`` ((3,) float), the BVH also holds each patch's control-point hull
+    projected along it: a ray with exactly that (normalized) direction whose line misses a
+    patch's projected hull cannot meet the patch, and its pair is culled before the chip.
+    For a grid of parallel rays (mass properties) this drops the pairs that a curved
+    patch's loose 3D box lets through (about 3x fewer pairs on surfaces of revolution).
     """
     cp = check_patches(patches)
     plo = cp.min(axis=(1, 2))
     phi = cp.max(axis=(1, 2))
+    hulls = None
+    if direction is not None:
+        # Normalized exactly as check_rays normalizes the rays' directions
+        _, d = check_rays(np.zeros((1, 3)), np.asarray(direction, float).reshape(1, 3))
+        d = d[0]
+        helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(d, helper)
+        e1 /= np.linalg.norm(e1)
+        axes = np.ascontiguousarray(np.array([e1, np.cross(d, e1)]))
+        centre = 0.5 * (plo.min(axis=0) + phi.max(axis=0)) if cp.shape[0] else np.zeros(3)
+        hx, hn = _projected_hulls(cp, axes, centre)
+        hulls = (np.ascontiguousarray(d), axes, centre, hx, hn) + _bin_hulls(hx, hn)
+    boxes = np.ascontiguousarray(np.stack([plo, phi], axis=1))
     if cp.shape[0] == 0:
         z = np.zeros((0, 3))
         e = np.zeros(0, np.int64)
-        return Bvh(z, z, e, e, e, e)
-    return Bvh(*_build_bvh(plo, phi, _LEAF_SIZE))
+        return Bvh(z, z, e, e, e, e, boxes, hulls)
+    return Bvh(*_build_bvh(plo, phi, _LEAF_SIZE), boxes, hulls)
+
+
+def _bin_hulls(hx, hn):
+    """A uniform grid of bins over the projected hulls, each listing (in patch order) the
+    patches whose hull's rectangle, grown by one bin against rounding, overlaps it; about
+    four bins per patch.  Patches without a hull (hn < 3) go in every bin.
+
+    Returns ``(origin (2,), bins per unit (2,), bins (2,) int, starts (B + 1,) int,
+    patches (K,) int)``; bin (i, j) is ``i * bins[1] + j``.
+    """
+    n_p = hn.shape[0]
+    ok = hn >= 3
+    if n_p == 0 or not ok.any():
+        return (np.zeros(2), np.zeros(2), np.zeros(2, np.int64), np.zeros(1, np.int64),
+                np.zeros(0, np.int64))
+    pts = [hx[k, :hn[k]] for k in range(n_p) if ok[k]]
+    rlo = np.array([x.min(axis=0) for x in pts])
+    rhi = np.array([x.max(axis=0) for x in pts])
+    glo, ghi = rlo.min(axis=0), rhi.max(axis=0)
+    ext = np.maximum(ghi - glo, 1e-300)
+    side = max(1, int(round(2.0 * math.sqrt(n_p))))
+    nb = np.maximum(1, np.round(side * ext / ext.max())).astype(np.int64)
+    per = nb / ext
+    lo_all = np.zeros((n_p, 2), np.int64)
+    hi_all = np.tile(nb - 1, (n_p, 1))
+    lo_all[ok] = np.maximum(np.floor((rlo - glo) * per).astype(np.int64) - 1, 0)
+    hi_all[ok] = np.minimum(np.floor((rhi - glo) * per).astype(np.int64) + 1, nb - 1)
+    counts = np.zeros(int(nb[0] * nb[1]), np.int64)
+    items = []
+    for k in range(n_p):
+        ii, jj = np.meshgrid(np.arange(lo_all[k, 0], hi_all[k, 0] + 1),
+                             np.arange(lo_all[k, 1], hi_all[k, 1] + 1), indexing="ij")
+        b = (ii * nb[1] + jj).ravel()
+        items.append(np.column_stack([b, np.full(b.size, k)]))
+    items = np.concatenate(items)
+    order = np.lexsort((items[:, 1], items[:, 0]))
+    items = items[order]
+    counts = np.bincount(items[:, 0], minlength=int(nb[0] * nb[1]))
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return (glo.astype(float), per.astype(float), nb, starts,
+            np.ascontiguousarray(items[:, 1].astype(np.int64)))
+
+
+@njit(**INLINE)
+def _box_slab(bx, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+    """:func:`solidray.kernel._chip.slab` of the ray against box ``bx[p]`` ((2, 3)),
+    on scalars (no row views); True on a hit."""
+    t0 = 0.0
+    t1 = np.inf
+    for c in range(3):
+        o = o0 if c == 0 else (o1 if c == 1 else o2)
+        dc = d0 if c == 0 else (d1 if c == 1 else d2)
+        iv = i0 if c == 0 else (i1 if c == 1 else i2)
+        lo = bx[p, 0, c]
+        hi = bx[p, 1, c]
+        if dc == 0.0:
+            if o < lo or o > hi:
+                return False
+            continue
+        ta = (lo - o) * iv
+        tb = (hi - o) * iv
+        lo_t = min(ta, tb)
+        hi_t = max(ta, tb)
+        lo_t -= abs(lo_t) * widen
+        hi_t += abs(hi_t) * widen
+        t0 = max(t0, lo_t)
+        t1 = min(t1, hi_t)
+    return t0 <= t1
+
+
+@njit(**INLINE)
+def _node_slab(blo, bhi, k, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+    """:func:`_box_slab` against BVH node ``k``'s box (``blo[k]``, ``bhi[k]``)."""
+    t0 = 0.0
+    t1 = np.inf
+    for c in range(3):
+        o = o0 if c == 0 else (o1 if c == 1 else o2)
+        dc = d0 if c == 0 else (d1 if c == 1 else d2)
+        iv = i0 if c == 0 else (i1 if c == 1 else i2)
+        lo = blo[k, c]
+        hi = bhi[k, c]
+        if dc == 0.0:
+            if o < lo or o > hi:
+                return False
+            continue
+        ta = (lo - o) * iv
+        tb = (hi - o) * iv
+        lo_t = min(ta, tb)
+        hi_t = max(ta, tb)
+        lo_t -= abs(lo_t) * widen
+        hi_t += abs(hi_t) * widen
+        t0 = max(t0, lo_t)
+        t1 = min(t1, hi_t)
+    return t0 <= t1
 
 
 @njit(**JIT)
-def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
-    """Ray/patch pairs whose control-point boxes the rays of ``r0 .. r1`` meet.
+def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx, hn,
+          glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1):
+    """Ray/patch pairs whose control-point boxes the rays of ``r0 .. r1`` meet, and, for a
+    ray along the hull direction of :meth:`Bvh.cull_arrays`, whose projected control-point
+    hulls it meets too.
 
-    Returns ``(pair_ray, pair_patch)``, in ray order and, per ray, in BVH leaf order.
+    A ray along the hull direction takes its candidates from the hulls' bin grid (its
+    point on their plane falls in one bin), any other ray from the BVH.  Returns
+    ``(pair_ray, pair_patch)``, in ray order and, per ray, in bin (patch) or BVH leaf
+    order; the pairs, not their order, decide what the chip returns, since results are
+    sorted per ray.
     """
     cap = max(16, 4 * (r1 - r0))
     pairs = np.empty((cap, 2), np.int64)
     n = 0
     widen = slab_widen()
     node_stack = np.empty(128, np.int64)
-    bx = np.empty((2, 3))
-    inv = np.empty(3)
     if blo.shape[0] == 0:
         return pairs[:0, 0].copy(), pairs[:0, 1].copy()
+    binned = gstart.shape[0] > 1
     for r in range(r0, r1):
-        o = origins[r]
-        d = dirs[r]
-        inverse_direction(d, inv)
+        o0 = origins[r, 0]
+        o1 = origins[r, 1]
+        o2 = origins[r, 2]
+        d0 = dirs[r, 0]
+        d1 = dirs[r, 1]
+        d2 = dirs[r, 2]
+        i0 = 1.0 / d0 if d0 != 0.0 else 0.0
+        i1 = 1.0 / d1 if d1 != 0.0 else 0.0
+        i2 = 1.0 / d2 if d2 != 0.0 else 0.0
+        # Along the hull direction: the ray's point on the hulls' plane, and its bin
+        along = (hn.shape[0] > 0 and d0 == hdir[0] and d1 == hdir[1] and d2 == hdir[2])
+        if along:
+            q0 = o0 - hcen[0]
+            q1 = o1 - hcen[1]
+            q2 = o2 - hcen[2]
+            pa = haxes[0, 0] * q0 + haxes[0, 1] * q1 + haxes[0, 2] * q2
+            pb = haxes[1, 0] * q0 + haxes[1, 1] * q1 + haxes[1, 2] * q2
+            fa = (pa - glo[0]) * gper[0]
+            fb = (pb - glo[1]) * gper[1]
+            # (a point off the grid, which only a patch without a hull could be met by,
+            # takes the BVH)
+            if binned and fa >= 0.0 and fb >= 0.0 and fa < gnb[0] and fb < gnb[1]:
+                b = np.int64(fa) * gnb[1] + np.int64(fb)
+                for x in range(gstart[b], gstart[b + 1]):
+                    p = gitems[x]
+                    if not _in_hull(hx, hn, p, pa, pb):
+                        continue
+                    if not _box_slab(pbox, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+                        continue
+                    if n == cap:
+                        cap *= 2
+                        pairs = grown(pairs, n, cap)
+                    pairs[n, 0] = r
+                    pairs[n, 1] = p
+                    n += 1
+                continue
+        else:
+            pa = 0.0
+            pb = 0.0
         ns = 1
         node_stack[0] = 0
         while ns > 0:
             ns -= 1
             k = node_stack[ns]
-            for c in range(3):
-                bx[0, c] = blo[k, c]
-                bx[1, c] = bhi[k, c]
-            ti, to = slab(bx, o, d, inv, widen)
-            if ti > to:
+            if not _node_slab(blo, bhi, k, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
                 continue
             if bchild[k] >= 0:
                 if ns + 2 > node_stack.shape[0]:
@@ -307,19 +555,9 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1):
                 continue
             for x in range(bstart[k], bstart[k] + bcount[k]):
                 p = border[x]
-                for c in range(3):
-                    bx[0, c] = cps[p, 0, 0, c]
-                    bx[1, c] = cps[p, 0, 0, c]
-                for i in range(4):
-                    for j in range(4):
-                        for c in range(3):
-                            v = cps[p, i, j, c]
-                            if v < bx[0, c]:
-                                bx[0, c] = v
-                            elif v > bx[1, c]:
-                                bx[1, c] = v
-                ti, to = slab(bx, o, d, inv, widen)
-                if ti > to:
+                if not _box_slab(pbox, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+                    continue
+                if along and not _in_hull(hx, hn, p, pa, pb):
                     continue
                 if n == cap:
                     cap *= 2
@@ -422,7 +660,8 @@ def _merge_sort(idx, tmp, ki, kf, lo, hi):
 
 
 @njit(**JIT)
-def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0, r1,
+def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx,
+                hn, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
                 world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
                 max_results):
     """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
@@ -433,7 +672,9 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs, r0
     and (t_in, t_out, normal), per-ray counts (nodes, subdivisions, results, reductions)
     and the number of pairs.
     """
-    pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, origins, dirs,
+    pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir,
+                                 haxes, hcen, hx, hn, glo, gper, gnb, gstart, gitems, origins,
+                                 dirs,
                                  r0, r1)
     n_pairs = pair_ray.shape[0]
     counts = np.zeros((n_pairs, 4), np.int64)
@@ -547,11 +788,12 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     if tree.order.shape[0] != cp.shape[0]:
         raise ValueError("bvh was built for a different patch set")
     nr = o.shape[0]
+    arrays = tree.cull_arrays()
     acc = 0.0 if cfg.accuracy is None else cfg.accuracy
     bounds = [(s, min(s + chunk, nr)) for s in range(0, nr, chunk)]
 
     def run(b):
-        return _cast_chunk(cp, tree.lo, tree.hi, tree.child, tree.start, tree.count, tree.order,
+        return _cast_chunk(cp, *arrays,
                            o, d, b[0], b[1], cfg.frame == "world", cfg.bits, cfg.guard_bits,
                            cfg.max_depth, cfg.stage_length, cfg.stages, acc, cfg.nearest,
                            cfg.max_results)

@@ -1839,7 +1839,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     for k, (name, src, ps, fit_of) in enumerate(parts):
         t0 = time.perf_counter()
         frame = ray_frame(ps.control_points)
-        one = _Solid1(src, ps, frame, build_bvh(ps.control_points))
+        one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
         cast = _make_caster(one, cfg, refine, threads, rcfg)
         prog = None
         if progress is not None:

@@ -430,7 +430,7 @@ def _one_at_a_time(P, o, d, cfg):
     cp = check_patches(P)
     o, d = check_rays(o, d)
     t = build_bvh(cp)
-    pr, pp = _cull(cp, t.lo, t.hi, t.child, t.start, t.count, t.order, o, d, 0, o.shape[0])
+    pr, pp = _cull(cp, *t.cull_arrays(), o, d, 0, o.shape[0])
     ws = workspace(cfg.max_depth)
     acc = 0.0 if cfg.accuracy is None else cfg.accuracy
     rows, counts = [], np.zeros((o.shape[0], 4), np.int64)
@@ -552,3 +552,65 @@ def test_frame_turn_keeps_slanted_planar_hits():
                   & (h.t_in[m] <= 3.0 + 1e-9) & (3.0 - 1e-9 <= h.t_out[m]))
         assert inside.any()
     assert len(h.ray) / 300 < 3.0
+
+
+# ---------------------------------------------------------------------------------------
+# Culling of parallel rays by the patches' projected control-point hulls
+
+
+def test_hull_culling_of_parallel_rays_keeps_every_true_intersection():
+    """A BVH built for one direction culls pairs whose ray line misses the patch's
+    projected control-point hull.  Every true intersection is still found, the results are
+    a subset of the unculled ones, and a dropped pair never had a true intersection."""
+    from solidray.allhits import build_bvh
+
+    rng = np.random.default_rng(11)
+    patches = []
+    for k in range(8):
+        R = random_rotation(rng)
+        patches.append(bulged_patch(rng, bulge=rng.uniform(-0.8, 0.8)) @ R.T
+                       + rng.normal(scale=0.6, size=3))
+    # A planar patch containing the direction (projects to a segment: never culled) and a
+    # collapsed one (all points equal)
+    d = np.array([0.3, -0.5, 0.8])
+    d /= np.linalg.norm(d)
+    side = np.cross(d, [1.0, 0.0, 0.0])
+    patches.append(flat_patch(np.array([0.1, 0.2, -0.3]), side, d))
+    patches.append(np.full((4, 4, 3), 0.25))
+    P = np.array(patches)
+    # Rays along d through points of the patches (and their corners), and at random
+    pts = [evaluate(P[k], rng.uniform(0, 1, 12), rng.uniform(0, 1, 12))[0] for k in range(8)]
+    pts.append(evaluate(P[8], rng.uniform(0, 1, 6), np.full(6, 0.5))[0])
+    pts.append(P[:, [0, 0, 3, 3], [0, 3, 0, 3]].reshape(-1, 3))
+    pts.append(rng.uniform(-2.0, 2.0, (60, 3)))
+    target = np.concatenate(pts)
+    o = target - 5.0 * d
+    dd = np.broadcast_to(d, o.shape)
+    cfg = KernelConfig(max_depth=12)
+    plain = all_hits(P, o, dd, cfg, bvh=build_bvh(P))
+    hull = all_hits(P, o, dd, cfg, bvh=build_bvh(P, direction=d))
+    assert hull.pairs < plain.pairs   # the culling is not vacuous
+    key = lambda h: set(zip(h.ray.tolist(), h.patch.tolist(), h.u0.tolist(), h.v0.tolist(),
+                            h.depth.tolist(), h.t_in.tolist()))
+    kept, every = key(hull), key(plain)
+    assert kept <= every
+    n_roots = 0
+    for r in range(o.shape[0]):
+        for p in range(P.shape[0]):
+            roots = ray_patch_roots(P[p], o[r], d)
+            # (the rays lying in the planar patch meet a whole segment of it, which the
+            # chip covers only in part, culled or not: covered() holds them to the plain
+            # run's results)
+            missed = covered(plain, roots, ray=r, patch=p)
+            n_roots += len(roots) - len(missed)
+            assert covered(hull, roots, ray=r, patch=p) == missed, (r, p, roots)
+    assert n_roots >= 100
+    # what the culling dropped had no true intersection
+    dropped = {(r, p) for r, p, *_ in every - kept}
+    for r, p in dropped:
+        assert ray_patch_roots(P[p], o[r], d) == [], (r, p)
+    # a ray not along the direction is culled by the boxes only
+    tilt = dd + [0.0, 1e-3, 0.0]
+    a = all_hits(P, o, tilt, cfg, bvh=build_bvh(P))
+    b = all_hits(P, o, tilt, cfg, bvh=build_bvh(P, direction=d))
+    assert a.pairs == b.pairs and key(a) == key(b)
