@@ -81,7 +81,8 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
             b = np.concatenate([r[1] for r in rec])
             sm = model.solid_model(k)
             frame = _mp.ray_frame(sm.patches.control_points)
-            one = _mp._Solid1(sm, sm.patches, frame, build_bvh(sm.patches.control_points))
+            one = _mp._Solid1(sm, sm.patches, frame,
+                              build_bvh(sm.patches.control_points, direction=frame.axes[2]))
             t0 = time.perf_counter()
             ref = make(one, KernelConfig(max_depth=full), True, threads)(a, b)
             t_full = time.perf_counter() - t0

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import (INLINE, JIT, grown, intersect_pair, inverse_direction, slab,
+from .kernel._chip import (CALL, JIT, grown, intersect_pair, inverse_direction, slab,
                            slab_widen, workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
@@ -328,7 +328,7 @@ def _projected_hulls(cps, axes, centre):
     return out, cnt
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def _in_hull(hx, hn, p, pa, pb):
     """Whether plane point (pa, pb) lies in patch p's projected hull, padded outwards by
     16 u of the coordinates' magnitude (the rounding of both projections and of the edge
@@ -423,7 +423,7 @@ def _bin_hulls(hx, hn):
             np.ascontiguousarray(items[:, 1].astype(np.int64)))
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def _box_slab(bx, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
     """:func:`solidray.kernel._chip.slab` of the ray against box ``bx[p]`` ((2, 3)),
     on scalars (no row views); True on a hit."""
@@ -450,7 +450,7 @@ def _box_slab(bx, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
     return t0 <= t1
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def _node_slab(blo, bhi, k, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
     """:func:`_box_slab` against BVH node ``k``'s box (``blo[k]``, ``bhi[k]``)."""
     t0 = 0.0

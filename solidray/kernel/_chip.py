@@ -19,16 +19,24 @@ import math
 import numpy as np
 from numba import njit
 
-JIT = dict(cache=True, nogil=True)
-#: The small pieces called once per pair or per node are inlined into their callers at
-#: numba's level: a call passes every array as a struct and costs more than their work.
+JIT = dict(cache=True, nogil=True, error_model="numpy")
+#: The small pieces called once per node are inlined into their callers at numba's level:
+#: a call passes every array as a struct and costs more than their work.  The pieces
+#: called once per pair or per result are plain calls (``JIT``) taking whole arrays: an
+#: inlined function's array arguments become new references, whose counting numba cannot
+#: prune across the callee's loops and branches, and in the per-pair setup that was ~58
+#: NRT_incref/decref pairs per pair (counted with gdb on 500 pairs), about half the time
+#: of a shallow search; a call passes its arrays borrowed.
 INLINE = dict(JIT, inline="always")
+#: Per-pair pieces that allocate nothing also leave numba's runtime out (no reference
+#: counting at all for their array arguments).
+CALL = dict(JIT, _nrt=False)
 
 # Stack entries beyond 3 D + 1 are never needed (each pop pushes at most 4 children).
 # Result rows (iu, iv, depth) and (t_in, t_out, nx, ny, nz) go to an int and a float table.
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def ray_frame(dirs, r, frame):
     """Right-handed orthonormal frame whose third row is a unit direction.
 
@@ -57,7 +65,7 @@ def ray_frame(dirs, r, frame):
     frame[2, 2] = d2
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def align_frame(cps, k, frame):
     """Turn a ray frame's e1, e2 about the ray to fit patch ``k``'s projection.
 
@@ -108,7 +116,7 @@ def align_frame(cps, k, frame):
         frame[1, c] = e2
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
 
@@ -338,7 +346,7 @@ def quadrant_tests(g, pad_lo, pad_hi, stack_b, sp, o, d, inv, widen, boxes, tt):
                     tt[k, 1] = min(tt[k, 1], hi_t)
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def slab(box, o, d, inv, widen):
     """Ray/box slab test on the half-line ``o + t d``, t >= 0.
 
@@ -408,7 +416,7 @@ def corner_cross(x00, y00, z00, x03, y03, z03, x30, y30, z30, x33, y33, z33):
     return n0, n1, n2
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def world_unit(n0, n1, n2, e1x, e1y, e1z, e2x, e2y, e2z, e3x, e3y, e3z, out):
     """Rotate a chip-frame vector back to world axes (the frame's rows are e1, e2, e3)
     and normalize it into ``out (3,)``; a zero vector stays zero."""
@@ -421,7 +429,7 @@ def world_unit(n0, n1, n2, e1x, e1y, e1z, e2x, e2y, e2z, e3x, e3y, e3z, out):
             out[k] /= nn
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def corner_normal(g, a, b, frame, out):
     """Normal of quadrant (a, b) of a split grid from its corners (paper, Extensions):
     :func:`corner_cross`, rotated back to world axes and normalized (:func:`world_unit`)."""
@@ -443,7 +451,7 @@ def slab_widen():
     return 2.0 * (3.0 * u / (1.0 - 3.0 * u))
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def inverse_direction(d, inv):
     """``inv = 1 / d`` componentwise, 0 where d is 0 (the slab tests' convention)."""
     for c in range(3):
@@ -686,7 +694,7 @@ def grown(rows, n, cap):
     return out
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
     """The root's padded box, the ray's slab test against it, and the origin moved there.
 
@@ -740,7 +748,7 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
     return t_in, t_out, move_pad
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p, m, o, d,
              frame):
     """Choose the chip's frame for one pair, prescale the patch and put the ray in it.

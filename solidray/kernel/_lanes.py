@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chip import (INLINE, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
+from ._chip import (CALL, INLINE, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
                     root_entry, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
@@ -39,7 +39,7 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
                        for k in range(4)], np.int64)
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, max_depth,
            widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane):
     """Prescale pair x into ``lane`` (as :func:`_chip.intersect_pair` and the start of
@@ -75,15 +75,7 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     return True
 
 
-@njit(**JIT)
-def _grown_stack(st, cap):
-    """The lanes' stacks ``st (W, S, k)`` with room for ``cap`` entries each."""
-    out = np.empty((st.shape[0], cap, st.shape[2]), st.dtype)
-    out[:, :st.shape[1]] = st
-    return out
-
-
-@njit(**INLINE)
+@njit(**CALL)
 def _lane_normal(g, lane, a, b, pf, x, out):
     """:func:`_chip.corner_normal` of quadrant (a, b) of one lane of a split grid (pair x)."""
     r00 = 7 * (3 * a) + 3 * b
@@ -100,7 +92,7 @@ def _lane_normal(g, lane, a, b, pf, x, out):
                pf[x, f + 5], pf[x, f + 6], pf[x, f + 7], pf[x, f + 8], out)
 
 
-@njit(**INLINE)
+@njit(**CALL)
 def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
                guard, accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root,
                frame, pf, counts, qv, ls, lp):
@@ -200,9 +192,10 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     sel = np.full(W, -1, np.int64)
     ls = np.zeros((LS_ROWS, W), np.int64)
     ls[LS_PAIR] = -1
-    # The stacks start small and grow: a lane rarely holds more than a few subpatches, and
-    # the full bound (3 D + 1 per lane) would be a fresh ~200 KB mapping per call
-    s_cap = 8
+    # The stacks hold the full bound, 3 D + 1 entries per lane (each pop pushes at most
+    # three): arrays that could be regrown in the loop would be reference-counted at every
+    # push
+    s_cap = 3 * max_depth + 1
     st_q = np.empty((W, s_cap, 48), np.int64)
     st_m = np.empty((W, s_cap, 3), np.int64)
     st_b = np.empty((W, s_cap, 6))
@@ -287,11 +280,6 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
                 a = k // 2
                 b = k % 2
                 s = st_n[lane]
-                if s == s_cap:
-                    s_cap *= 2
-                    st_q = _grown_stack(st_q, s_cap)
-                    st_m = _grown_stack(st_m, s_cap)
-                    st_b = _grown_stack(st_b, s_cap)
                 for y in range(48):
                     v = gv[_QUAD_ROWS[k, y], lane]
                     if trunc:
