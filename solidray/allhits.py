@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import (CALL, JIT, grown, intersect_pair, inverse_direction, slab,
+from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, inverse_direction, slab,
                            slab_widen, workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
@@ -423,44 +423,18 @@ def _bin_hulls(hx, hn):
             np.ascontiguousarray(items[:, 1].astype(np.int64)))
 
 
-@njit(**CALL)
-def _box_slab(bx, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
-    """:func:`solidray.kernel._chip.slab` of the ray against box ``bx[p]`` ((2, 3)),
-    on scalars (no row views); True on a hit."""
+@njit(**INLINE)
+def _slab_hit(l0, l1, l2, h0, h1, h2, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+    """:func:`solidray.kernel._chip.slab` of the ray against the box ``(l, h)``, all on
+    scalars (no arrays, so nothing to reference-count); True on a hit."""
     t0 = 0.0
     t1 = np.inf
     for c in range(3):
         o = o0 if c == 0 else (o1 if c == 1 else o2)
         dc = d0 if c == 0 else (d1 if c == 1 else d2)
         iv = i0 if c == 0 else (i1 if c == 1 else i2)
-        lo = bx[p, 0, c]
-        hi = bx[p, 1, c]
-        if dc == 0.0:
-            if o < lo or o > hi:
-                return False
-            continue
-        ta = (lo - o) * iv
-        tb = (hi - o) * iv
-        lo_t = min(ta, tb)
-        hi_t = max(ta, tb)
-        lo_t -= abs(lo_t) * widen
-        hi_t += abs(hi_t) * widen
-        t0 = max(t0, lo_t)
-        t1 = min(t1, hi_t)
-    return t0 <= t1
-
-
-@njit(**CALL)
-def _node_slab(blo, bhi, k, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
-    """:func:`_box_slab` against BVH node ``k``'s box (``blo[k]``, ``bhi[k]``)."""
-    t0 = 0.0
-    t1 = np.inf
-    for c in range(3):
-        o = o0 if c == 0 else (o1 if c == 1 else o2)
-        dc = d0 if c == 0 else (d1 if c == 1 else d2)
-        iv = i0 if c == 0 else (i1 if c == 1 else i2)
-        lo = blo[k, c]
-        hi = bhi[k, c]
+        lo = l0 if c == 0 else (l1 if c == 1 else l2)
+        hi = h0 if c == 0 else (h1 if c == 1 else h2)
         if dc == 0.0:
             if o < lo or o > hi:
                 return False
@@ -494,6 +468,7 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen
     n = 0
     widen = slab_widen()
     node_stack = np.empty(128, np.int64)
+    cand = np.empty(cps.shape[0], np.int64)   # a patch is at most once in a bin or a leaf
     if blo.shape[0] == 0:
         return pairs[:0, 0].copy(), pairs[:0, 1].copy()
     binned = gstart.shape[0] > 1
@@ -519,52 +494,53 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen
             fb = (pb - glo[1]) * gper[1]
             # (a point off the grid, which only a patch without a hull could be met by,
             # takes the BVH)
-            if binned and fa >= 0.0 and fb >= 0.0 and fa < gnb[0] and fb < gnb[1]:
-                b = np.int64(fa) * gnb[1] + np.int64(fb)
-                for x in range(gstart[b], gstart[b + 1]):
-                    p = gitems[x]
-                    if not _in_hull(hx, hn, p, pa, pb):
-                        continue
-                    if not _box_slab(pbox, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
-                        continue
-                    if n == cap:
-                        cap *= 2
-                        pairs = grown(pairs, n, cap)
-                    pairs[n, 0] = r
-                    pairs[n, 1] = p
-                    n += 1
-                continue
+            grid = binned and fa >= 0.0 and fb >= 0.0 and fa < gnb[0] and fb < gnb[1]
         else:
-            pa = 0.0
-            pb = 0.0
-        ns = 1
-        node_stack[0] = 0
-        while ns > 0:
-            ns -= 1
-            k = node_stack[ns]
-            if not _node_slab(blo, bhi, k, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
-                continue
-            if bchild[k] >= 0:
-                if ns + 2 > node_stack.shape[0]:
-                    wider = np.empty(2 * node_stack.shape[0], np.int64)
-                    wider[:ns] = node_stack[:ns]
-                    node_stack = wider
-                node_stack[ns] = bchild[k] + 1
-                node_stack[ns + 1] = bchild[k]
-                ns += 2
-                continue
-            for x in range(bstart[k], bstart[k] + bcount[k]):
-                p = border[x]
-                if not _box_slab(pbox, p, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+            pa = pb = fa = fb = 0.0
+            grid = False
+        # Candidates: the ray's bin, or the leaves of the BVH whose boxes it meets
+        nc = 0
+        if grid:
+            b = np.int64(fa) * gnb[1] + np.int64(fb)
+            for x in range(gstart[b], gstart[b + 1]):
+                cand[nc] = gitems[x]
+                nc += 1
+        else:
+            ns = 1
+            node_stack[0] = 0
+            while ns > 0:
+                ns -= 1
+                k = node_stack[ns]
+                if not _slab_hit(blo[k, 0], blo[k, 1], blo[k, 2], bhi[k, 0], bhi[k, 1],
+                                 bhi[k, 2], o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
                     continue
-                if along and not _in_hull(hx, hn, p, pa, pb):
+                if bchild[k] >= 0:
+                    if ns + 2 > node_stack.shape[0]:
+                        wider = np.empty(2 * node_stack.shape[0], np.int64)
+                        wider[:ns] = node_stack[:ns]
+                        node_stack = wider
+                    node_stack[ns] = bchild[k] + 1
+                    node_stack[ns + 1] = bchild[k]
+                    ns += 2
                     continue
-                if n == cap:
-                    cap *= 2
-                    pairs = grown(pairs, n, cap)
-                pairs[n, 0] = r
-                pairs[n, 1] = p
-                n += 1
+                for x in range(bstart[k], bstart[k] + bcount[k]):
+                    cand[nc] = border[x]
+                    nc += 1
+        # Keep those whose hull (along the direction) and box the ray meets
+        for y in range(nc):
+            p = cand[y]
+            if along and not _in_hull(hx, hn, p, pa, pb):
+                continue
+            if not _slab_hit(pbox[p, 0, 0], pbox[p, 0, 1], pbox[p, 0, 2], pbox[p, 1, 0],
+                             pbox[p, 1, 1], pbox[p, 1, 2], o0, o1, o2, d0, d1, d2, i0, i1,
+                             i2, widen):
+                continue
+            if n == cap:
+                cap *= 2
+                pairs = grown(pairs, n, cap)
+            pairs[n, 0] = r
+            pairs[n, 1] = p
+            n += 1
     return pairs[:n, 0].copy(), pairs[:n, 1].copy()
 
 
