@@ -204,7 +204,7 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  300,000 rays is
-#: 3-7 s per solid on a 2-core machine at about 10-12 us per ray (bench/massprops.py);
+#: 1.5-4.3 s per solid on a 2-core machine at about 5-8 us per ray (bench/massprops.py);
 #: raise it with ``max_rays`` / ``--max-rays`` for tighter tolerances: at 1e-6, 12 of the
 #: 16 models converge within 0.3-1.8M rays (4-24 s), but loft takes 217 s for 2M.
 MASSPROPS_MAX_RAYS = 300_000
