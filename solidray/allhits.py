@@ -23,8 +23,8 @@ import numpy as np
 from numba import njit
 
 from .kernel import KernelConfig
-from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, inverse_direction, slab,
-                           slab_widen, workspace)
+from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, slab_scalars, slab_widen,
+                           workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
 
@@ -407,7 +407,6 @@ def _bin_hulls(hx, hn):
     hi_all = np.tile(nb - 1, (n_p, 1))
     lo_all[ok] = np.maximum(np.floor((rlo - glo) * per).astype(np.int64) - 1, 0)
     hi_all[ok] = np.minimum(np.floor((rhi - glo) * per).astype(np.int64) + 1, nb - 1)
-    counts = np.zeros(int(nb[0] * nb[1]), np.int64)
     items = []
     for k in range(n_p):
         ii, jj = np.meshgrid(np.arange(lo_all[k, 0], hi_all[k, 0] + 1),
@@ -425,28 +424,8 @@ def _bin_hulls(hx, hn):
 
 @njit(**INLINE)
 def _slab_hit(l0, l1, l2, h0, h1, h2, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
-    """:func:`solidray.kernel._chip.slab` of the ray against the box ``(l, h)``, all on
-    scalars (no arrays, so nothing to reference-count); True on a hit."""
-    t0 = 0.0
-    t1 = np.inf
-    for c in range(3):
-        o = o0 if c == 0 else (o1 if c == 1 else o2)
-        dc = d0 if c == 0 else (d1 if c == 1 else d2)
-        iv = i0 if c == 0 else (i1 if c == 1 else i2)
-        lo = l0 if c == 0 else (l1 if c == 1 else l2)
-        hi = h0 if c == 0 else (h1 if c == 1 else h2)
-        if dc == 0.0:
-            if o < lo or o > hi:
-                return False
-            continue
-        ta = (lo - o) * iv
-        tb = (hi - o) * iv
-        lo_t = min(ta, tb)
-        hi_t = max(ta, tb)
-        lo_t -= abs(lo_t) * widen
-        hi_t += abs(hi_t) * widen
-        t0 = max(t0, lo_t)
-        t1 = min(t1, hi_t)
+    """Whether the ray meets the box ``(l, h)``: :func:`solidray.kernel._chip.slab_scalars`."""
+    t0, t1 = slab_scalars(l0, l1, l2, h0, h1, h2, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen)
     return t0 <= t1
 
 

@@ -346,6 +346,35 @@ def quadrant_tests(g, pad_lo, pad_hi, stack_b, sp, o, d, inv, widen, boxes, tt):
                     tt[k, 1] = min(tt[k, 1], hi_t)
 
 
+@njit(**INLINE)
+def slab_scalars(l0, l1, l2, h0, h1, h2, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen):
+    """:func:`slab` on scalars: the box ``(l, h)``, origin ``o``, direction ``d`` and
+    ``i = 1/d`` (0 where d is 0).  No arrays, so inlined it has nothing to
+    reference-count (the culling's per-node test)."""
+    t0 = 0.0
+    t1 = np.inf
+    for c in range(3):
+        o = o0 if c == 0 else (o1 if c == 1 else o2)
+        dc = d0 if c == 0 else (d1 if c == 1 else d2)
+        iv = i0 if c == 0 else (i1 if c == 1 else i2)
+        lo = l0 if c == 0 else (l1 if c == 1 else l2)
+        hi = h0 if c == 0 else (h1 if c == 1 else h2)
+        if dc == 0.0:
+            # an exact interval check on the origin: its slab spans all t
+            if o < lo or o > hi:
+                return 1.0, 0.0
+            continue
+        ta = (lo - o) * iv
+        tb = (hi - o) * iv
+        lo_t = min(ta, tb)
+        hi_t = max(ta, tb)
+        lo_t -= abs(lo_t) * widen
+        hi_t += abs(hi_t) * widen
+        t0 = max(t0, lo_t)
+        t1 = min(t1, hi_t)
+    return t0, t1
+
+
 @njit(**CALL)
 def slab(box, o, d, inv, widen):
     """Ray/box slab test on the half-line ``o + t d``, t >= 0.
@@ -365,23 +394,8 @@ def slab(box, o, d, inv, widen):
         t_in > t_out means a miss.  A zero direction component is tested as an exact
         interval check on the origin (its slab then spans all t): no 0 * inf NaN can occur.
     """
-    t0 = 0.0
-    t1 = np.inf
-    inside = True
-    for c in range(3):
-        ta = (box[0, c] - o[c]) * inv[c]
-        tb = (box[1, c] - o[c]) * inv[c]
-        lo_t = min(ta, tb)
-        hi_t = max(ta, tb)
-        lo_t -= abs(lo_t) * widen
-        hi_t += abs(hi_t) * widen
-        flat = d[c] == 0.0
-        inside &= (not flat) | ((o[c] >= box[0, c]) & (o[c] <= box[1, c]))
-        t0 = t0 if flat else max(t0, lo_t)
-        t1 = t1 if flat else min(t1, hi_t)
-    if not inside:
-        return 1.0, 0.0
-    return t0, t1
+    return slab_scalars(box[0, 0], box[0, 1], box[0, 2], box[1, 0], box[1, 1], box[1, 2],
+                        o[0], o[1], o[2], d[0], d[1], d[2], inv[0], inv[1], inv[2], widen)
 
 
 @njit(**INLINE)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chip import (CALL, INLINE, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
+from ._chip import (CALL, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
                     root_entry, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
