@@ -115,16 +115,40 @@ def _refine(P, o, dn, u, v, t):
         dm = [mpmath.mpf(float(c)) for c in dn]
         for _ in range(30):
             S, Su, Sv = _mp_eval(P, x[0], x[1])
-            F = mpmath.matrix([S[c] - om[c] - x[2] * dm[c] for c in range(3)])
-            J = mpmath.matrix([[Su[c], Sv[c], -dm[c]] for c in range(3)])
-            try:
-                dx = mpmath.lu_solve(J, F)
-            except ZeroDivisionError:
+            F = [S[c] - om[c] - x[2] * dm[c] for c in range(3)]
+            J = [[Su[c], Sv[c], -dm[c]] for c in range(3)]
+            dx = _solve3(J, F)
+            if dx is None:   # singular Jacobian (tangency, collapsed patch): keep x
                 break
             x = [x[k] - dx[k] for k in range(3)]
             if max(abs(dx[k]) for k in range(3)) < mpmath.mpf(10) ** -40:
                 break
         return [float(x[0]), float(x[1]), float(x[2])]
+
+
+def _det3(A):
+    return (A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1])
+            - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0])
+            + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]))
+
+
+def _solve3(A, b):
+    """Cramer's rule for a 3x3 mpmath system; None when A is singular to the working
+    precision (|det| below 10^-(dps-5) times the product of the column norms).
+
+    mpmath's own ``lu_solve`` is not used here: on a matrix with an exactly zero column and
+    tiny non-zero entries elsewhere it fails inside its pivot search with a TypeError
+    instead of reporting the singularity (mpmath 1.3; 1.4 has the guard)."""
+    det = _det3(A)
+    cols = [mpmath.sqrt(sum(A[r][c] ** 2 for r in range(3))) for c in range(3)]
+    scale = cols[0] * cols[1] * cols[2]
+    if scale == 0 or abs(det) <= mpmath.mpf(10) ** (5 - mpmath.mp.dps) * scale:
+        return None
+    out = []
+    for c in range(3):
+        Ac = [[b[r] if k == c else A[r][k] for k in range(3)] for r in range(3)]
+        out.append(_det3(Ac) / det)
+    return out
 
 
 def subpatch(P, u0, u1, v0, v1):
