@@ -27,6 +27,7 @@ from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, slab_scalar
                            workspace)
 from .kernel._lanes import search_pairs
 from .patchset import PatchSet
+from .tolerances import UNIT_ROUNDOFF
 
 __all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "check_patches"]
 
@@ -124,6 +125,14 @@ def check_patches(patches) -> np.ndarray:
 def check_rays(origins, directions):
     """Validate rays; return contiguous (R, 3) origins and *unit* directions.
 
+    A direction that is already unit to rounding (``|d . d - 1| <= 12 u``) is kept as it
+    is, bit for bit; any other is scaled by its largest component and divided by its
+    length.  That makes the normalization idempotent: its own output (whose squared length
+    is within 6 u of 1 for the length's 3 u and the division's u per component, and is
+    computed within 3 u more) passes the test unchanged, so rays checked twice (``spans``
+    then ``all_hits``) keep the exact direction that :func:`build_bvh` stored for its
+    hull culling, which only takes a ray whose direction is that one bit for bit.
+
     Raises
     ------
     ValueError
@@ -155,7 +164,9 @@ def check_rays(origins, directions):
         raise ValueError(f"direction of ray {int(np.argmax(big == 0.0))} is zero")
     ds = d / big[:, None]
     n = np.sqrt((ds * ds).sum(axis=1))
-    du = ds / n[:, None]
+    with np.errstate(over="ignore"):
+        unit = np.abs((d * d).sum(axis=1) - 1.0) <= 12.0 * UNIT_ROUNDOFF
+    du = np.where(unit[:, None], d, ds / n[:, None])
     return np.ascontiguousarray(o), np.ascontiguousarray(du)
 
 

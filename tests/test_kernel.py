@@ -605,12 +605,64 @@ def test_hull_culling_of_parallel_rays_keeps_every_true_intersection():
             n_roots += len(roots) - len(missed)
             assert covered(hull, roots, ray=r, patch=p) == missed, (r, p, roots)
     assert n_roots >= 100
-    # what the culling dropped had no true intersection
-    dropped = {(r, p) for r, p, *_ in every - kept}
-    for r, p in dropped:
-        assert ray_patch_roots(P[p], o[r], d) == [], (r, p)
+    # what the culling dropped had no true intersection: the pairs themselves, from the
+    # culling step, not only those that had results
+    from solidray.allhits import _cull, check_rays
+    oc, dc = check_rays(o, dd)
+    pairs = {}
+    for name, tree in (("plain", build_bvh(P)), ("hull", build_bvh(P, direction=d))):
+        pr, pp = _cull(P, *tree.cull_arrays(), oc, dc, 0, oc.shape[0])
+        pairs[name] = set(zip(pr.tolist(), pp.tolist()))
+    assert pairs["hull"] <= pairs["plain"]
+    dropped = pairs["plain"] - pairs["hull"]
+    assert len(dropped) == plain.pairs - hull.pairs > 0
+    for r, p in sorted(dropped):
+        assert len(ray_patch_roots(P[p], o[r], d)) == 0, (r, p)
     # a ray not along the direction is culled by the boxes only
     tilt = dd + [0.0, 1e-3, 0.0]
     a = all_hits(P, o, tilt, cfg, bvh=build_bvh(P))
     b = all_hits(P, o, tilt, cfg, bvh=build_bvh(P, direction=d))
     assert a.pairs == b.pairs and key(a) == key(b)
+
+
+def test_check_rays_normalization_is_idempotent():
+    """check_rays keeps a direction that is unit to rounding bit for bit, and its own
+    output is such a direction: rays checked twice (grouping.spans, then all_hits) keep
+    the exact direction a BVH's hull culling was built for."""
+    from solidray.allhits import check_rays
+
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(20000, 3)) * 10.0 ** rng.uniform(-300, 300, (20000, 1))
+    d[::7, 0] = 0.0
+    d[1::11, 1:] = 0.0
+    d[np.abs(d).max(axis=1) == 0.0] = 1.0
+    o = np.zeros_like(d)
+    _, d1 = check_rays(o, d)
+    _, d2 = check_rays(o, d1)
+    np.testing.assert_array_equal(d1, d2)
+    np.testing.assert_allclose(np.linalg.norm(d1, axis=1), 1.0, rtol=4e-16)
+    # a unit vector computed elsewhere (np.linalg.norm) is kept exactly
+    u = rng.normal(size=(100, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    np.testing.assert_array_equal(check_rays(o[:100], u)[1], u)
+    # a direction far from unit length is still normalized
+    _, d3 = check_rays(o[:1], np.array([[0.0, 3.0, 4.0]]))
+    np.testing.assert_array_equal(d3, [[0.0, 0.6, 0.8]])
+
+
+def test_hull_culling_takes_rays_checked_twice():
+    """Rays along a BVH's hull direction that went through check_rays first (as
+    grouping.spans passes them on) are culled by the hulls, not by the boxes alone."""
+    from solidray.allhits import build_bvh, check_rays
+    from solidray.massprops import DIRECTION
+
+    rng = np.random.default_rng(5)
+    P = np.array([bulged_patch(rng, bulge=0.6) @ random_rotation(rng).T
+                  + rng.normal(scale=0.5, size=3) for _ in range(12)])
+    d = DIRECTION / np.linalg.norm(DIRECTION)
+    target = rng.uniform(-1.5, 1.5, (400, 3))
+    o, dc = check_rays(target - 5.0 * d, np.broadcast_to(d, target.shape))
+    cfg = KernelConfig(max_depth=8)
+    hull = all_hits(P, o, dc, cfg, bvh=build_bvh(P, direction=d))
+    plain = all_hits(P, o, dc, cfg, bvh=build_bvh(P))
+    assert hull.pairs < plain.pairs
