@@ -995,6 +995,14 @@ def _hidden_share(gx):
     second is the widest gap, which lies within a child (``(0.5 - 0.1127) / 2 = 0.194``).
     (A non-convex hidden structure, such as a thin curved slot between the rays, can
     exceed them.)
+
+    The strip argument is not a proof: a convex region need not lie between two rows of
+    one axis.  A thin triangle from a leaf corner to the opposite corner, threading between
+    the value points, covers 0.096 of the leaf, above the 0.056 edge strip that corner lies
+    in (``tests/test_massprops.py`` checks that every child-corner share is at least the
+    largest value-free triangle with its apex at the probe).  A random search over convex
+    polygons (session 5) found at most 0.101 of the leaf for a child-corner probe, under
+    the 0.113 used.
     """
     g = np.asarray(gx, float)
     rows = np.sort(np.concatenate([g / 2.0, (1.0 + g) / 2.0]))

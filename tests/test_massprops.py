@@ -431,6 +431,42 @@ def test_hidden_share_from_the_gauss_rule():
     assert boundary == pytest.approx((0.5 - x) / 2)     # the widest gap, within a child
 
 
+def test_hidden_share_holds_the_widest_value_free_triangle():
+    """The share charged for a structure that only a child's corner ray sees is at least
+    the area of every triangle with its apex at that probe and its other corners on the
+    leaf's boundary that holds none of the leaf's value rays (a convex region the probe can
+    see; the strip argument alone would give a leaf corner 0.056, but such a triangle from
+    a leaf corner towards the opposite one covers 0.096)."""
+    from solidray.massprops import _gauss, _hidden_share
+    gx = _gauss(3)[0]
+    corner, _ = _hidden_share(gx)
+    rows = np.sort(np.concatenate([gx / 2, (1 + gx) / 2]))
+    V = np.array([(x, y) for x in rows for y in rows])
+    s = (np.arange(96) + 0.5) / 96
+    z, o = np.zeros_like(s), np.ones_like(s)
+    B = np.concatenate([np.c_[s, z], np.c_[o, s], np.c_[s, o], np.c_[z, s],
+                        [[0, 0], [1, 0], [1, 1], [0, 1]]])
+    A, C = B[:, None, :], B[None, :, :]
+
+    def cross(p, q, r):
+        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    widest = {}
+    for px in (0.0, 0.5, 1.0):
+        for py in (0.0, 0.5, 1.0):
+            p = np.array([px, py])
+            area = 0.5 * np.abs(cross(p, A, C))
+            free = np.ones(area.shape, bool)
+            for v in V:
+                d1, d2, d3 = cross(p, A, v), cross(A, C, v), cross(C, p, v)
+                free &= ~(((d1 >= 0) & (d2 >= 0) & (d3 >= 0))
+                          | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0)))
+            widest[(px, py)] = float(np.where(free, area, 0.0).max())
+    assert max(widest.values()) <= corner
+    assert widest[(0.0, 0.0)] > gx.min() / 2 + 0.03    # not the edge strip's 0.056
+
+
 def test_repair_config_only_below_full_depth():
     from solidray.kernel import KernelConfig
     from solidray.massprops import kernel_config, repair_config
