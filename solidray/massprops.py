@@ -827,6 +827,11 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
 # Casting one batch of rays
 
 
+#: Rays below which a cast is not cut up for the threads (each block's set-up, a BVH
+#: walk and a few compiled calls, is then a sizeable part of its work).
+_SPLIT_MIN = 1024
+
+
 @dataclass
 class _Solid1:
     """What the integrator needs of one solid."""
@@ -866,12 +871,15 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
     nt = _n_threads(threads)
 
     def cast(a, b) -> _Cast:
-        if a.shape[0] > block:
+        n = a.shape[0]
+        if n > block or (nt > 1 and n >= 2 * _SPLIT_MIN):
             # Fixed blocks bound the memory of the chip's results (grazing rays near a
             # silhouette return many) and run on the threads whole, chip, grouping and
-            # Newton together; every ray's result is its own, so neither the blocks nor
-            # the thread count change a bit
-            bounds = [(s, min(s + block, a.shape[0])) for s in range(0, a.shape[0], block)]
+            # Newton together; a smaller cast is cut into one block per thread.  Every
+            # ray's result is its own, so neither the blocks nor the thread count change
+            # a bit
+            size = block if n > block else -(-n // nt)
+            bounds = [(s, min(s + size, n)) for s in range(0, n, size)]
 
             def one(se):
                 return cast1(a[se[0]:se[1]], b[se[0]:se[1]], 1)
@@ -1155,8 +1163,15 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                                            frame.lo[1] + cj * hb, frame.lo[1] + (cj + 1) * hb])))
         return np.arange(start, start + k)
 
+    joined = {}
+
     def cat(lst):
-        return np.concatenate(lst) if len(lst) > 1 else lst[0]
+        # The stores only grow (by append), so a list's join is kept until it grows
+        hit = joined.get(id(lst))
+        if hit is None or hit[0] != len(lst):
+            hit = (len(lst), np.concatenate(lst) if len(lst) > 1 else lst[0])
+            joined[id(lst)] = hit
+        return hit[1]
 
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")

@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from solidray import cli
+from solidray import cli, tolerances
 from solidray.cad_import import load_step
 from solidray.massprops import DIRECTION, integrate_rays, mass_properties, ray_frame
 
@@ -244,6 +244,18 @@ def test_deterministic_across_threads(cube_run):
     assert np.array_equal(a.total.inertia, b.total.inertia)
     assert np.array_equal(a.total.center_of_mass, b.total.center_of_mass)
     assert a.total.rays == b.total.rays
+
+
+def test_deterministic_across_threads_on_a_step_part():
+    """Rounds of every size (one block, blocks per thread, fixed blocks) give the same
+    bits on 1, 2 and 3 threads."""
+    model = load_step(MODELS / "cylinder.step")
+    runs = [mass_properties(model, 1e-4, threads=t).total for t in (1, 2, 3)]
+    for r in runs[1:]:
+        assert r.rays == runs[0].rays > 2 * tolerances.MASSPROPS_CAST_BLOCK
+        assert r.volume == runs[0].volume
+        assert np.array_equal(r.inertia, runs[0].inertia)
+        assert np.array_equal(r.center_of_mass, runs[0].center_of_mass)
 
 
 def test_volume_only_is_cheaper(cube_run):
