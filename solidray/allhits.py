@@ -583,7 +583,11 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
     return out_i[:n_out], out_f[:n_out], counts
 
 
-@njit(**JIT)
+#: Runs of results up to this long are sorted by insertion.
+_SHORT_RUN = 16
+
+
+@njit(**INLINE)
 def _before(ki, kf, a, b):
     """Result a sorts before result b: by (t_in, patch, u0, v0, depth)."""
     if kf[a, 0] != kf[b, 0]:
@@ -597,17 +601,23 @@ def _before(ki, kf, a, b):
     return kf[a, 3] < kf[b, 3]
 
 
+@njit(**INLINE)
+def _insertion_sort(idx, ki, kf, lo, hi):
+    """Stable sort of a short run ``idx[lo:hi]`` by :func:`_before`."""
+    for x in range(lo + 1, hi):
+        v = idx[x]
+        y = x
+        while y > lo and _before(ki, kf, v, idx[y - 1]):
+            idx[y] = idx[y - 1]
+            y -= 1
+        idx[y] = v
+
+
 @njit(**JIT)
 def _merge_sort(idx, tmp, ki, kf, lo, hi):
     """Stable sort of ``idx[lo:hi]`` by :func:`_before` (insertion sort on short runs)."""
-    if hi - lo <= 16:
-        for x in range(lo + 1, hi):
-            v = idx[x]
-            y = x
-            while y > lo and _before(ki, kf, v, idx[y - 1]):
-                idx[y] = idx[y - 1]
-                y -= 1
-            idx[y] = v
+    if hi - lo <= _SHORT_RUN:
+        _insertion_sort(idx, ki, kf, lo, hi)
         return
     mid = (lo + hi) // 2
     _merge_sort(idx, tmp, ki, kf, lo, mid)
@@ -692,8 +702,11 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
         fill[r] += 1
     tmp = np.empty(n, np.int64)
     for r in range(nr):
-        if start[r + 1] - start[r] > 1:
+        # (most rays have a few results: sorted in place, without a call per ray)
+        if start[r + 1] - start[r] > _SHORT_RUN:
             _merge_sort(idx, tmp, ki, kf, start[r], start[r + 1])
+        elif start[r + 1] - start[r] > 1:
+            _insertion_sort(idx, ki, kf, start[r], start[r + 1])
     out_i = np.empty((n, 5), np.int64)
     out_f = np.empty((n, 5))
     for z in range(n):
@@ -785,11 +798,38 @@ def _gather(parts, nr) -> Hits:
         of = np.zeros((0, 5))
         cnt = np.zeros((0, 4), np.int64)
         pairs = 0
-    size = np.ldexp(1.0, -oi[:, 4])
-    u0 = oi[:, 2] * size
-    v0 = oi[:, 3] * size
-    return Hits(ray=oi[:, 0].copy(), patch=oi[:, 1].copy(), u0=u0, u1=u0 + size, v0=v0,
-                v1=v0 + size, t_in=of[:, 0].copy(), t_out=of[:, 1].copy(), depth=oi[:, 4].copy(),
-                normal=np.ascontiguousarray(of[:, 2:5]), nodes=cnt[:, 0].copy(),
+    ray, patch, depth, uv, tt, normal = _columns(oi, of)
+    return Hits(ray=ray, patch=patch, u0=uv[0], u1=uv[1], v0=uv[2], v1=uv[3], t_in=tt[0],
+                t_out=tt[1], depth=depth, normal=normal, nodes=cnt[:, 0].copy(),
                 subdivisions=cnt[:, 1].copy(), results=cnt[:, 2].copy(), reduced=cnt[:, 3].copy(),
                 pairs=pairs)
+
+
+@njit(**JIT)
+def _columns(oi, of):
+    """The result rows as Hits' columns, in one pass: ray, patch, depth (n,) int, (u0, u1,
+    v0, v1) (4, n), (t_in, t_out) (2, n) and normal (n, 3); the parameter box of a result
+    at depth k and index (iu, iv) is ``[iu, iu + 1] 2**-k`` by ``[iv, iv + 1] 2**-k``."""
+    n = oi.shape[0]
+    ray = np.empty(n, np.int64)
+    patch = np.empty(n, np.int64)
+    depth = np.empty(n, np.int64)
+    uv = np.empty((4, n))
+    tt = np.empty((2, n))
+    normal = np.empty((n, 3))
+    for y in range(n):
+        size = math.ldexp(1.0, -oi[y, 4])
+        ray[y] = oi[y, 0]
+        patch[y] = oi[y, 1]
+        depth[y] = oi[y, 4]
+        u0 = oi[y, 2] * size
+        v0 = oi[y, 3] * size
+        uv[0, y] = u0
+        uv[1, y] = u0 + size
+        uv[2, y] = v0
+        uv[3, y] = v0 + size
+        tt[0, y] = of[y, 0]
+        tt[1, y] = of[y, 1]
+        for c in range(3):
+            normal[y, c] = of[y, 2 + c]
+    return ray, patch, depth, uv, tt, normal
