@@ -1009,7 +1009,7 @@ def _hidden_share(gx):
     the value points, covers 0.096 of the leaf, above the 0.056 edge strip that corner lies
     in (``tests/test_massprops.py`` checks that every child-corner share is at least the
     largest value-free triangle with its apex at the probe).  A random search over convex
-    polygons (session 5) found at most 0.101 of the leaf for a child-corner probe, under
+    polygons found at most 0.101 of the leaf for a child-corner probe, under
     the 0.113 used.
     """
     g = np.asarray(gx, float)
