@@ -406,9 +406,10 @@ def _bin_hulls(hx, hn):
     if n_p == 0 or not ok.any():
         return (np.zeros(2), np.zeros(2), np.zeros(2, np.int64), np.zeros(1, np.int64),
                 np.zeros(0, np.int64))
-    pts = [hx[k, :hn[k]] for k in range(n_p) if ok[k]]
-    rlo = np.array([x.min(axis=0) for x in pts])
-    rhi = np.array([x.max(axis=0) for x in pts])
+    # Each hull's rectangle (its vertices are the first hn of the 17 rows)
+    vert = (np.arange(hx.shape[1])[None, :] < hn[:, None])[ok]
+    rlo = np.where(vert[:, :, None], hx[ok], np.inf).min(axis=1)
+    rhi = np.where(vert[:, :, None], hx[ok], -np.inf).max(axis=1)
     glo, ghi = rlo.min(axis=0), rhi.max(axis=0)
     ext = np.maximum(ghi - glo, 1e-300)
     side = max(1, int(round(2.0 * math.sqrt(n_p))))
@@ -418,13 +419,13 @@ def _bin_hulls(hx, hn):
     hi_all = np.tile(nb - 1, (n_p, 1))
     lo_all[ok] = np.maximum(np.floor((rlo - glo) * per).astype(np.int64) - 1, 0)
     hi_all[ok] = np.minimum(np.floor((rhi - glo) * per).astype(np.int64) + 1, nb - 1)
-    items = []
-    for k in range(n_p):
-        ii, jj = np.meshgrid(np.arange(lo_all[k, 0], hi_all[k, 0] + 1),
-                             np.arange(lo_all[k, 1], hi_all[k, 1] + 1), indexing="ij")
-        b = (ii * nb[1] + jj).ravel()
-        items.append(np.column_stack([b, np.full(b.size, k)]))
-    items = np.concatenate(items)
+    # Every (bin, patch) of the patches' bin ranges, then sorted by bin, then patch
+    size = hi_all - lo_all + 1
+    count = size[:, 0] * size[:, 1]
+    k = np.repeat(np.arange(n_p), count)
+    t = np.arange(k.size) - np.repeat(np.cumsum(count) - count, count)
+    b = (lo_all[k, 0] + t // size[k, 1]) * nb[1] + lo_all[k, 1] + t % size[k, 1]
+    items = np.column_stack([b, k])
     order = np.lexsort((items[:, 1], items[:, 0]))
     items = items[order]
     counts = np.bincount(items[:, 0], minlength=int(nb[0] * nb[1]))

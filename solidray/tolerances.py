@@ -204,9 +204,10 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  300,000 rays is
-#: 1.5-4.3 s per solid on a 2-core machine at about 5-8 us per ray (bench/massprops.py);
-#: raise it with ``max_rays`` / ``--max-rays`` for tighter tolerances: at 1e-6, 12 of the
-#: 16 models converge within 0.3-1.8M rays (4-24 s), but loft takes 217 s for 2M.
+#: 1.2-3.1 s per solid on a 2-core machine at about 4-6 us per ray (``python
+#: bench/massprops.py --tolerance 1e-6``, session 5); raise it with ``max_rays`` /
+#: ``--max-rays`` for tighter tolerances: at 1e-6 and a 2M budget, 12 of the 16 models
+#: converged within 0.3-1.8M rays (4-24 s) in session 3, but loft took 146-217 s.
 MASSPROPS_MAX_RAYS = 300_000
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays

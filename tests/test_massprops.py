@@ -247,10 +247,19 @@ def test_deterministic_across_threads(cube_run):
 
 
 def test_deterministic_across_threads_on_a_step_part():
-    """Rounds of every size (one block, blocks per thread, fixed blocks) give the same
-    bits on 1, 2 and 3 threads."""
+    """Rounds cut into one block per thread and rounds cut into fixed blocks give the same
+    bits on 1, 2 and 3 threads (casts too small to cut: the cube test above)."""
+    import re
+
+    from solidray.massprops import _SPLIT_MIN
     model = load_step(MODELS / "cylinder.step")
-    runs = [mass_properties(model, 1e-4, threads=t).total for t in (1, 2, 3)]
+    seen = []
+    runs = [mass_properties(model, 1e-4, threads=t, progress=lambda f, m: seen.append(m)).total
+            for t in (1, 2, 3)]
+    rays = [int(m.group(1)) for s in seen[:len(seen) // 3] if (m := re.search(r"(\d+) rays", s))]
+    cast = np.diff([0] + rays)
+    block = tolerances.MASSPROPS_CAST_BLOCK
+    assert ((cast >= 2 * _SPLIT_MIN) & (cast <= block)).any() and (cast > block).any()
     for r in runs[1:]:
         assert r.rays == runs[0].rays > 2 * tolerances.MASSPROPS_CAST_BLOCK
         assert r.volume == runs[0].volume

@@ -22,7 +22,7 @@ from numba import njit
 JIT = dict(cache=True, nogil=True, error_model="numpy")
 #: The small pieces called once per node are inlined into their callers at numba's level:
 #: a call passes every array as a struct and costs more than their work.  The pieces
-#: called once per pair or per result are plain calls (``JIT``) taking whole arrays: an
+#: called once per pair or per result are plain calls (``CALL``) taking whole arrays: an
 #: inlined function's array arguments become new references, whose counting numba cannot
 #: prune across the callee's loops and branches, and in the per-pair setup that was ~58
 #: NRT_incref/decref pairs per pair (counted with gdb on 500 pairs), about half the time
