@@ -234,7 +234,7 @@ def _dot3(a0, a1, a2, b0, b1, b2):
 
 @njit(**_JIT, inline="always")
 def _lu_solve3(a00, a01, a02, a10, a11, a12, a20, a21, a22, f0, f1, f2):
-    """Solve ``A x = f`` for one 3x3 system like np.linalg.solve (LAPACK getrf + getrs).
+    """Solve ``A x = f`` for one 3x3 system: Gaussian elimination with partial pivoting.
 
     Parameters
     ----------
@@ -245,16 +245,19 @@ def _lu_solve3(a00, a01, a02, a10, a11, a12, a20, a21, a22, f0, f1, f2):
     Returns
     -------
     ok : bool
-        Whether np.linalg.det(A) is finite and non-zero (numpy takes it as
-        ``sign * exp(sum log |u_ii|)`` of the same LU factors); x is only solved then.
+        Whether every pivot is non-zero and their product, taken as
+        ``exp(sum log |u_ii|)`` where the plain product would leave the float range, is
+        finite and non-zero; x is only solved then.
     x0, x1, x2 : float
 
     Notes
     -----
-    The operation order is OpenBLAS's: getf2 is left-looking (dot and gemv updates, the
-    column below the pivot scaled by the pivot's reciprocal), getrs runs the two triangular
-    solves column by column with axpy, and its kernels fuse multiply-adds.  Checked
-    against np.linalg.solve on many systems (tests/test_grouping.py).
+    The operation order is LAPACK's as OpenBLAS 0.3.2x ran it (getf2 left-looking, the
+    column below the pivot scaled by the pivot's reciprocal, getrs by axpy, fused
+    multiply-adds), so on those builds it matched np.linalg.solve bit for bit.  It is
+    the project's own solve: its bits do not depend on the numpy installed (OpenBLAS
+    0.3.31 rounds differently).  Partial pivoting on 3x3 is backward stable, with growth
+    at most 4; ``tests/test_grouping.py`` holds its residuals to that bound.
     """
     # getf2, column 0: pivot (the first largest), row swap, scale by the reciprocal
     p0 = 0
@@ -286,8 +289,8 @@ def _lu_solve3(a00, a01, a02, a10, a11, a12, a20, a21, a22, f0, f1, f2):
     u22 = a22 - _fma(l21, u12, l20 * a02)
     if u22 == 0.0:
         return False, 0.0, 0.0, 0.0
-    # numpy's det is finite and non-zero whenever the plain product of the pivots is far
-    # inside the float range (always, but for extreme scales: then it is taken numpy's way)
+    # The determinant is finite and non-zero whenever the plain product of the pivots is
+    # far inside the float range (always, but for extreme scales: then it is taken in logs)
     prod = abs(a00) * abs(b1) * abs(u22)
     if not (1e-300 <= prod <= 1e300):
         det = np.exp((np.log(abs(a00)) + np.log(abs(b1))) + np.log(abs(u22)))

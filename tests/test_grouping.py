@@ -279,7 +279,15 @@ def test_compiled_patch_evaluation_is_patch_derivatives_bit_for_bit():
     assert np.array_equal(out, np.hstack([S, Su, Sv]))
 
 
-def test_compiled_3x3_solve_matches_numpy():
+def test_compiled_3x3_solve_is_backward_stable():
+    """Newton's 3x3 solve against the bound of partial pivoting and against numpy.
+
+    Higham (Accuracy and Stability, Thm 9.5): ``|A x - f|_inf <= gamma_9 |L|_inf |U|_inf
+    |x|_inf`` with ``|L|_inf <= 3`` and ``|U|_inf <= 3 rho |A|_inf``, growth ``rho <= 4``;
+    the check's own float residual adds a few u more.  The singularity flag must be set
+    for structurally singular systems and never for clearly regular ones (numpy's det
+    decides, which does not tie the test to one LAPACK's last bits).
+    """
     from numba import njit
     from solidray.grouping import _lu_solve3
 
@@ -298,15 +306,30 @@ def test_compiled_3x3_solve_matches_numpy():
     F = rng.normal(size=(J.shape[0], 3))
     x = np.zeros_like(F)
     ok = np.zeros(J.shape[0], bool)
-    with np.errstate(all="ignore"):
-        det = np.linalg.det(J)
-    expect_ok = np.isfinite(det) & (det != 0.0)
     solve_all(J, F, x, ok)
-    assert np.array_equal(ok, expect_ok) and (~ok).sum() > 100
-    ref = np.linalg.solve(J[ok], F[ok][..., None])[..., 0]
-    # bit for bit with OpenBLAS's fused kernels (x86-64 with FMA); other LAPACKs round
-    # differently in the last bits
-    np.testing.assert_allclose(x[ok], ref, rtol=1e-9, atol=0)
+    # Flags: structurally singular (a zero row or column) -> not ok; clearly regular -> ok
+    zero_line = (np.abs(J).sum(axis=2) == 0).any(axis=1) | (np.abs(J).sum(axis=1) == 0).any(axis=1)
+    assert zero_line.sum() > 100 and not ok[zero_line].any()
+    with np.errstate(all="ignore"):
+        rows = np.linalg.norm(J, axis=2).prod(axis=1)
+        det = np.linalg.det(J)
+        regular = np.isfinite(det) & (det != 0) & (np.abs(det) >= 1e-8 * rows)
+    assert regular.sum() > 11000 and ok[regular].all()
+    # Residuals within the backward-stability bound, for every system it solved
+    u = 2.0 ** -53
+    g9 = 9 * u / (1 - 9 * u)
+    An = np.abs(J).sum(axis=2).max(axis=1)
+    xn = np.abs(x).max(axis=1)
+    r = np.abs(np.einsum("kij,kj->ki", J, x) - F).max(axis=1)
+    bound = (g9 * 3 * 3 * 4 + 6 * u) * An * xn + 2 * u * np.abs(F).max(axis=1)
+    # (in the block scaled by 10**(+-160) a true solution can leave the float range)
+    fin = ok & np.isfinite(x).all(axis=1)
+    assert fin[:10000].sum() == ok[:10000].sum() and np.all(r[fin] <= bound[fin])
+    # and the solution itself where the system is well conditioned
+    good = ok & (np.linalg.cond(J) < 1e6)
+    ref = np.linalg.solve(J[good], F[good][..., None])[..., 0]
+    assert good.sum() > 9000
+    np.testing.assert_allclose(x[good], ref, rtol=1e-8, atol=0)
 
 
 def test_compiled_reductions_and_orders_match_numpy():
