@@ -80,11 +80,17 @@ class _Rows:
 
 
 def _casteljau(b, a0, a1, a2, a3):
-    """One curve split at 1/2 by adding and halving: 4 points -> 7 (as split_grid)."""
+    """One curve split at 1/2 by adding and halving: 4 points -> 7 (as split_grid).
+
+    The halving is a *logical* shift right: the datapath's values are never negative
+    (``prescale`` quantizes ``p - m >= 0`` and every later value is an average of them), so
+    it equals split_grid's arithmetic ``>> 1`` bit for bit, and AVX2 has it for 64-bit
+    lanes (an arithmetic one it lacks, and emulates in three instructions).
+    """
     one = ir.Constant(_VEC, [1] * LANES)
 
     def avg(x, y):
-        return b.ashr(b.add(x, y), one)
+        return b.lshr(b.add(x, y), one)
 
     ab = avg(a0, a1)
     bc = avg(a1, a2)
@@ -242,6 +248,15 @@ def quadrant_tests(typingctx, kb, lp, widen, boxes, tt, code):
         def fconst(x):
             return ir.Constant(_FVEC, [x] * LANES)
 
+        # Extents are integers in [0, 2**52) (the datapath is DATAPATH_BITS <= 52 wide and
+        # never negative): OR-ing in the exponent of 2**52 and subtracting 2**52 converts
+        # them exactly, in two vector instructions (AVX2 has no int64 -> double one).
+        magic_i = ir.Constant(_VEC, [0x4330000000000000] * LANES)
+        magic_f = fconst(2.0 ** 52)
+
+        def to_float(v):
+            return builder.fsub(builder.bitcast(builder.or_(v, magic_i), _FVEC), magic_f)
+
         o = [pa.load(LP_OM + c) for c in range(3)]
         inv = [pa.load(LP_INV + c) for c in range(3)]
         flat = [builder.fcmp_ordered("==", inv[c], fconst(0.0)) for c in range(3)]
@@ -265,8 +280,8 @@ def quadrant_tests(typingctx, kb, lp, widen, boxes, tt, code):
             inside = true
             small = true
             for c in range(3):
-                lo = builder.sitofp(ka.load(6 * k + 2 * c), _FVEC)
-                hi = builder.sitofp(ka.load(6 * k + 2 * c + 1), _FVEC)
+                lo = to_float(ka.load(6 * k + 2 * c))
+                hi = to_float(ka.load(6 * k + 2 * c + 1))
                 flo = fmax(builder.fsub(lo, pad_lo), plo[c])
                 fhi = fmin(builder.fadd(hi, pad_hi), phi[c])
                 ba.store(6 * k + 2 * c, flo)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 #: Width of the software datapath in bits: the L bits of a prescaled control point plus
 #: the guard bits kept below them (G = DATAPATH_BITS - L).  48 keeps every box corner an
 #: integer below 2**53 (exact in float64) and every sum in the subdivider below 2**51.
+#: The eight-lane code relies on values below 2**52 (its exact int -> float conversion).
 DATAPATH_BITS = 48
 
 MODES = ("all", "nearest")
