@@ -640,14 +640,15 @@ def _merge_sort(idx, tmp, ki, kf, lo, hi):
 def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx,
                 hn, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
                 world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
-                max_results):
+                max_results, shared):
     """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
 
     Culls pairs (:func:`_cull`), runs the chip on them (eight lanes at a time in all mode,
     :func:`solidray.kernel._lanes.search_pairs`; pairs that overflow there, and nearest
     mode, by :func:`_search_scalar`), and sorts.  Returns rows (ray, patch, iu, iv, depth)
     and (t_in, t_out, normal), per-ray counts (nodes, subdivisions, results, reductions)
-    and the number of pairs.
+    and the number of pairs.  ``shared``: every ray has the same direction (each patch is
+    then prescaled once per call, with the same bits).
     """
     pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir,
                                  haxes, hcen, hx, hn, glo, gper, gnb, gstart, gitems, origins,
@@ -662,7 +663,7 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     else:
         ri, rf, c3, overflow = search_pairs(cps, pair_patch, pair_ray, origins, dirs,
                                             world_frame, bits, guard, max_depth, stage_length,
-                                            stages, accuracy, max_results)
+                                            stages, accuracy, max_results, shared)
         counts[:, :3] = c3
         todo = np.nonzero(overflow)[0]
         if todo.shape[0] > 0:
@@ -771,12 +772,14 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     arrays = tree.cull_arrays()
     acc = 0.0 if cfg.accuracy is None else cfg.accuracy
     bounds = [(s, min(s + chunk, nr)) for s in range(0, nr, chunk)]
+    # Parallel rays (a mass-properties grid) share each patch's prescale
+    shared = bool(nr > 0 and (d == d[0]).all())
 
     def run(b):
         return _cast_chunk(cp, *arrays,
                            o, d, b[0], b[1], cfg.frame == "world", cfg.bits, cfg.guard_bits,
                            cfg.max_depth, cfg.stage_length, cfg.stages, acc, cfg.nearest,
-                           cfg.max_results)
+                           cfg.max_results, shared)
 
     nt = min(_n_threads(threads), max(1, len(bounds)))
     if nt == 1:

@@ -108,14 +108,42 @@ def ray_patch_roots(P, o, d, seeds=24, slack=1e-9):
     return out
 
 
+def ray_misses_hull_box(P, o, d, pad_rel=1e-8):
+    """Whether the half-line o + t d (t >= 0) clearly misses the box of P's control points.
+
+    A Bezier patch lies in the convex hull of its control points, hence in their box; the
+    box is padded by ``pad_rel`` of the scale :func:`ray_patch_roots` accepts roots at
+    (its residual 1e-9 of it), so a True here means that function would return no root.
+    A cheap filter for tests that search many ray/patch pairs.
+    """
+    o = np.asarray(o, float)
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    scale = max(np.abs(P).max(), np.abs(o).max(), 1.0)
+    lo = P.reshape(-1, 3).min(axis=0) - pad_rel * scale
+    hi = P.reshape(-1, 3).max(axis=0) + pad_rel * scale
+    t0, t1 = 0.0, np.inf
+    for c in range(3):
+        if d[c] == 0.0:
+            if not lo[c] <= o[c] <= hi[c]:
+                return True
+            continue
+        a, b = (lo[c] - o[c]) / d[c], (hi[c] - o[c]) / d[c]
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+    # (widened by a relative 1e-12: the float slab test's own rounding)
+    return t0 > t1 * (1.0 + 1e-12) + 1e-12 * scale
+
+
 def _refine(P, o, dn, u, v, t):
     with mpmath.workdps(50):
         x = [mpmath.mpf(float(u)), mpmath.mpf(float(v)), mpmath.mpf(float(t))]
         om = [mpmath.mpf(float(c)) for c in o]
         dm = [mpmath.mpf(float(c)) for c in dn]
+        tiny = mpmath.mpf(10) ** -40 * max(1.0, float(np.abs(P).max()), float(np.abs(o).max()))
         for _ in range(30):
             S, Su, Sv = _mp_eval(P, x[0], x[1])
             F = [S[c] - om[c] - x[2] * dm[c] for c in range(3)]
+            if max(abs(f) for f in F) < tiny:   # a root to the working precision
+                break
             J = [[Su[c], Sv[c], -dm[c]] for c in range(3)]
             dx = _solve3(J, F)
             if dx is None:   # singular Jacobian (tangency, collapsed patch): keep x

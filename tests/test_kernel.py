@@ -10,8 +10,8 @@ from solidray.allhits import all_hits
 from solidray.kernel import KernelConfig
 from solidray.kernel._chip import split_grid
 
-from reference import (bulged_patch, evaluate, flat_patch, random_rotation, ray_patch_roots,
-                       subpatch)
+from reference import (bulged_patch, evaluate, flat_patch, random_rotation, ray_misses_hull_box,
+                       ray_patch_roots, subpatch)
 
 CONFIGS = [KernelConfig(), KernelConfig(frame="world"), KernelConfig(bits=12),
            KernelConfig(bits=24, stages=3), KernelConfig(bits=12, stages=2, frame="world")]
@@ -478,6 +478,31 @@ def test_lane_search_is_the_chips_search_bit_for_bit(cfg):
     assert h.pairs == pairs
 
 
+@pytest.mark.parametrize("frame", ["ray", "world"])
+def test_shared_direction_prescales_each_patch_once_with_the_same_bits(frame):
+    """Parallel rays (a mass-properties grid) take each patch's prescale from a per-call
+    cache (the prescale depends on the patch and the direction only): the results and
+    counts are the chip's per-pair search, bit for bit."""
+    rng = np.random.default_rng(31)
+    P = np.concatenate([np.stack([bulged_patch(rng, bulge=0.7) @ random_rotation(rng).T
+                                  + rng.normal(scale=0.3, size=3) for _ in range(5)]),
+                        rng.normal(size=(2, 4, 4, 3))])
+    d = np.array([0.31, -0.52, 0.79])
+    targets = np.concatenate([evaluate(P[k], rng.uniform(0, 1, 30), rng.uniform(0, 1, 30))[0]
+                              for k in range(P.shape[0])])
+    o = targets - 4.0 * d / np.linalg.norm(d)
+    dd = np.repeat(d[None], o.shape[0], axis=0)
+    cfg = KernelConfig(frame=frame, max_depth=14)
+    h = all_hits(P, o, dd, cfg, threads=1, chunk=64)
+    ref, counts, pairs = _one_at_a_time(P, o, dd, cfg)
+    assert len(h) == ref.shape[0] > 300
+    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
+    np.testing.assert_array_equal(got, ref)
+    for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
+        np.testing.assert_array_equal(getattr(h, f), counts[:, c])
+    assert h.pairs == pairs
+
+
 def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
     # A ray in a planar patch meets ~2**D subpatches: past max_results the pair is searched
     # again shallower, exactly as the scalar search does it
@@ -597,6 +622,8 @@ def test_hull_culling_of_parallel_rays_keeps_every_true_intersection():
     n_roots = 0
     for r in range(o.shape[0]):
         for p in range(P.shape[0]):
+            if ray_misses_hull_box(P[p], o[r], d):
+                continue    # no root to look for
             roots = ray_patch_roots(P[p], o[r], d)
             # (the rays lying in the planar patch meet a whole segment of it, which the
             # chip covers only in part, culled or not: covered() holds them to the plain

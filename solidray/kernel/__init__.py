@@ -12,15 +12,18 @@ Datapath and rounding model
 ---------------------------
 The host prescales each ray/patch pair (:func:`_chip.prescale`): the control points are
 moved into the chip's frame (world axes, or the ray's own orthonormal frame turned about
-the ray to fit the patch, :func:`_chip.align_frame`), the origin
-goes to the patch's minimum box corner, a power of two ``s`` brings the largest extent into
+the ray to fit the patch, :func:`_chip.align_frame`) about the patch's first control point
+(so that rays of one direction share the prescale, :func:`_chip.patch_in_chip`), the
+origin goes to the patch's minimum box corner, a power of two ``s`` brings the largest extent into
 [1/2, 1), and each coordinate becomes an L-bit unsigned fixed-point number.  The software
 datapath keeps ``G = 48 - L`` guard bits below those L bits, so values are integers in
 units of ``2**-(L+G)`` of the scaled box (a *grid unit*; ``unit`` grid units per world
 length).  Five roundings happen, each bounded:
 
-1. Frame change, in float64: ``|p_computed - p_exact| <= (gamma_5 + skew) ||P - o||_1`` per
-   coordinate, ``pre`` grid units (rounded up, plus one).
+1. Frame change, in float64: the control points and the ray's origin are moved about the
+   patch's first control point c0, and their difference is off by at most
+   ``gamma_6 (2 ||P - c0||_1 + ||o - c0||_1) + skew (||P - c0||_1 + ||o - c0||_1)`` per
+   coordinate (:func:`_chip.ray_in_chip`), ``pre`` grid units (rounded up, plus one).
 2. Quantization rounds *down*: ``0 <= exact - q < 2**G``.
 3. Subdivision: every halving ``(a + b) >> 1`` truncates.  In one curve split the three
    de Casteljau levels lose at most 1/2, 1 and 3/2 units; errors already present are

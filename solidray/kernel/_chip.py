@@ -117,29 +117,28 @@ def align_frame(cps, k, frame):
 
 
 @njit(**CALL)
-def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
+def prescale(cps, k, frame, bits, guard, q, p, m):
     """Move a patch into the chip's frame and quantize it to L-bit fixed point.
 
-    Arrays are passed whole with an index rather than as rows: a row view costs a pair of
-    reference-count updates, which in the hot loops costs more than the arithmetic.
+    The patch is moved about its own first control point ``c0 = cps[k, 0, 0]``, not about
+    a ray's origin, so the chip's control points depend on the patch and the frame alone:
+    rays that share a direction share them (:func:`_lanes.search_pairs` prescales such a
+    patch once).  Arrays are passed whole with an index rather than as rows: a row view
+    costs a pair of reference-count updates, which in the hot loops costs more than the
+    arithmetic.
 
     Parameters
     ----------
     cps : (P, 4, 4, 3) float
         World control points ``[patch, i_u, j_v, xyz]``; patch ``k`` is prescaled.
-    origins : (R, 3) float
-        World ray origins; ``origins[r]`` becomes the frame's origin before the box
-        corner shift.
     frame : (3, 3) float
         Rows are the chip's axes in world coordinates (identity for the world frame).
-    skew : float
-        Bound on how far the ray leaves the frame's third axis per unit length (the ray
-        frame's ``|e1 . d|, |e2 . d|``; 0 in the world frame, where the ray is not an axis).
     bits, guard : int
         L and G; the grid unit is ``2**-(L+G)`` of the power-of-two scaled box.
     q : (3, 4, 4) int64
-        Output: ``floor((p - m) s 2**L) * 2**G`` with p the control points in the frame,
-        m their minimum corner, s the power of two putting the largest extent in [1/2, 1).
+        Output: ``floor((p - m) s 2**L) * 2**G`` with p the control points in the frame
+        (about c0), m their minimum corner, s the power of two putting the largest extent
+        in [1/2, 1).
     p : (4, 4, 3) float
         Output: the control points in the frame (float64, before the shift).
     m : (3,) float
@@ -149,17 +148,18 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
     -------
     unit : float
         Grid units per world length unit, ``s 2**(L+G)``.
-    pre : float
-        Bound, in grid units, on the floating-point error of the frame change.
+    far : float
+        ``max ||cp - c0||_1`` over the control points (the scale of the rounding bound,
+        :func:`ray_in_chip`).
     """
     # (Running minima and maxima in locals: the arrays may alias, which would keep LLVM
     # from holding them in registers.)
     m0 = m1 = m2 = np.inf
     x0 = x1 = x2 = -np.inf
     far = 0.0
-    o0 = origins[r, 0]
-    o1 = origins[r, 1]
-    o2 = origins[r, 2]
+    o0 = cps[k, 0, 0, 0]
+    o1 = cps[k, 0, 0, 1]
+    o2 = cps[k, 0, 0, 2]
     f00, f01, f02 = frame[0, 0], frame[0, 1], frame[0, 2]
     f10, f11, f12 = frame[1, 0], frame[1, 1], frame[1, 2]
     f20, f21, f22 = frame[2, 0], frame[2, 1], frame[2, 2]
@@ -199,7 +199,7 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
             ext = e
     # Choose the power-of-two scale: largest extent into [1/2, 1)
     if ext == 0.0:
-        ext = max(far, 1.0)
+        ext = max(abs(o0) + abs(o1) + abs(o2), 1.0)
     expo = math.frexp(ext)[1]
     scale_l = math.ldexp(1.0, bits - expo)  # s 2**L
     one_g = np.int64(1) << guard
@@ -210,15 +210,7 @@ def prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew):
             q[1, i, j] = np.int64(np.floor((p[i, j, 1] - m1) * scale_l)) * one_g
             q[2, i, j] = np.int64(np.floor((p[i, j, 2] - m2) * scale_l)) * one_g
     unit = math.ldexp(scale_l, guard)
-    # Error of the frame change: r = cp - o (1 rounding), 3 products and 2 sums (gamma_3
-    # on |f||r|) and the shift by m (1 rounding): gamma_5 * ||cp - o||_1.  And in the ray
-    # frame the chip takes the ray as exactly the third axis, while the computed axes are
-    # orthogonal to it only to within ``skew``: over its length to the patch, at most
-    # ||cp - o||_1, the ray strays from that axis by at most skew * ||cp - o||_1.
-    u = 2.0 ** -53
-    g5 = 5.0 * u / (1.0 - 5.0 * u)
-    pre = np.ceil((g5 + skew) * far * unit) + 1.0
-    return unit, pre
+    return unit, far
 
 
 @njit(**INLINE)
@@ -763,9 +755,118 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
 
 
 @njit(**CALL)
+def patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m, frame):
+    """Choose the chip's frame for patch ``k`` and ray direction ``dirs[r]``, and prescale
+    the patch in it (:func:`prescale`).  What it computes depends on the patch and the
+    direction only, not on the ray's origin.
+
+    Parameters
+    ----------
+    cps : (P, 4, 4, 3) float
+    dirs : (R, 3) float
+        Unit directions; ``dirs[r]`` is used.
+    world_frame : bool
+        Prescale in world axes (True) or in the ray's own frame (False).
+    q, p, m : as :func:`prescale`
+    frame : (3, 3) float
+        Output: the chip's axes in world coordinates.
+
+    Returns
+    -------
+    unit, far : float
+        As :func:`prescale`.
+    skew : float
+        Bound on how far the ray leaves the frame's third axis per unit length (the ray
+        frame's ``|e1 . d|, |e2 . d|`` as computed, plus their rounding; 0 in the world
+        frame, where the ray is not an axis).
+    """
+    if world_frame:
+        for a in range(3):
+            for b in range(3):
+                frame[a, b] = 1.0 if a == b else 0.0
+        skew = 0.0
+    else:
+        ray_frame(dirs, r, frame)
+        align_frame(cps, k, frame)
+        # How far the computed e1, e2 are from orthogonal to the ray: the products as
+        # computed, plus their own rounding (gamma_3 |e| |d|, under 4 u for unit rows)
+        s1 = abs(frame[0, 0] * dirs[r, 0] + frame[0, 1] * dirs[r, 1]
+                 + frame[0, 2] * dirs[r, 2])
+        s2 = abs(frame[1, 0] * dirs[r, 0] + frame[1, 1] * dirs[r, 1]
+                 + frame[1, 2] * dirs[r, 2])
+        skew = max(s1, s2) + 4.0 * 2.0 ** -53
+    unit, far = prescale(cps, k, frame, bits, guard, q, p, m)
+    return unit, far, skew
+
+
+@njit(**CALL)
+def ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m, unit, far, skew,
+                frame, o, d):
+    """Put ray ``r`` in the chip frame of a patch prescaled by :func:`patch_in_chip`.
+
+    Parameters
+    ----------
+    cps : (P, 4, 4, 3) float
+    origins, dirs : (R, 3) float
+        World rays, unit directions; ray ``r`` is used.
+    m, unit, far, skew, frame
+        The patch's prescale (:func:`patch_in_chip`).
+    o, d : (3,) float
+        Output: the ray origin (grid units, about the patch's minimum corner m) and unit
+        direction in the chip frame.
+
+    Returns
+    -------
+    pre : float
+        Bound, in grid units, on the floating-point error of the frame change between
+        the ray and the patch's control points.
+    acc_grid : float
+        The result size in grid units: the accuracy, but at least two L-bit steps.
+
+    Notes
+    -----
+    Rounding (``c0`` the patch's first control point, ``far = max ||cp - c0||_1``,
+    ``n1 = ||o - c0||_1``): a control point in the frame, ``F (cp - c0)``, is off by at most
+    ``gamma_4 far`` (one subtraction, a three-term dot product), and its shift by m by
+    ``u |v - m| <= 2 u far``; the ray's origin likewise by ``gamma_4 n1 + u (n1 + far)``.
+    Only the difference between the two matters (m is a common shift, its own error
+    cancels), so ``gamma_6 (2 far + n1)`` bounds it.  In the ray frame the chip takes the
+    ray as exactly the third axis, while the computed axes are orthogonal to it only to
+    within ``skew``: over its length to the patch, at most ``far + n1``, the ray strays
+    from that axis by at most ``skew (far + n1)``.
+    """
+    c0 = cps[k, 0, 0, 0]
+    c1 = cps[k, 0, 0, 1]
+    c2 = cps[k, 0, 0, 2]
+    r0 = origins[r, 0] - c0
+    r1 = origins[r, 1] - c1
+    r2 = origins[r, 2] - c2
+    n1 = abs(r0) + abs(r1) + abs(r2)
+    w0 = dirs[r, 0]
+    w1 = dirs[r, 1]
+    w2 = dirs[r, 2]
+    for c in range(3):
+        # The ray's origin in grid units (the scaling by the power of two is exact)
+        o[c] = ((frame[c, 0] * r0 + frame[c, 1] * r1 + frame[c, 2] * r2) - m[c]) * unit
+        d[c] = frame[c, 0] * w0 + frame[c, 1] * w1 + frame[c, 2] * w2
+    if not world_frame:
+        d[0] = 0.0
+        d[1] = 0.0
+        d[2] = 1.0
+    u = 2.0 ** -53
+    g6 = 6.0 * u / (1.0 - 6.0 * u)
+    pre = np.ceil((g6 * (2.0 * far + n1) + skew * (far + n1)) * unit) + 1.0
+    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
+    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
+    resolution = 2.0 * float(np.int64(1) << guard)
+    return pre, max(accuracy * unit, resolution)
+
+
+@njit(**CALL)
 def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p, m, o, d,
              frame):
-    """Choose the chip's frame for one pair, prescale the patch and put the ray in it.
+    """Choose the chip's frame for one pair, prescale the patch and put the ray in it
+    (:func:`patch_in_chip`, then :func:`ray_in_chip`).
 
     Parameters
     ----------
@@ -785,42 +886,15 @@ def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p,
 
     Returns
     -------
-    unit, pre : float
+    unit : float
         As :func:`prescale`.
-    acc_grid : float
-        The result size in grid units: the accuracy, but at least two L-bit steps.
+    pre, acc_grid : float
+        As :func:`ray_in_chip`.
     """
-    if world_frame:
-        for a in range(3):
-            for b in range(3):
-                frame[a, b] = 1.0 if a == b else 0.0
-        skew = 0.0
-    else:
-        ray_frame(dirs, r, frame)
-        align_frame(cps, k, frame)
-        # How far the computed e1, e2 are from orthogonal to the ray: the products as
-        # computed, plus their own rounding (gamma_3 |e| |d|, under 4 u for unit rows)
-        s1 = abs(frame[0, 0] * dirs[r, 0] + frame[0, 1] * dirs[r, 1]
-                 + frame[0, 2] * dirs[r, 2])
-        s2 = abs(frame[1, 0] * dirs[r, 0] + frame[1, 1] * dirs[r, 1]
-                 + frame[1, 2] * dirs[r, 2])
-        skew = max(s1, s2) + 4.0 * 2.0 ** -53
-    unit, pre = prescale(cps, k, origins, r, frame, bits, guard, q, p, m, skew)
-    w0 = dirs[r, 0]
-    w1 = dirs[r, 1]
-    w2 = dirs[r, 2]
-    for c in range(3):
-        # The ray's origin in grid units: exact, a power-of-two multiple of -m
-        o[c] = -m[c] * unit
-        d[c] = frame[c, 0] * w0 + frame[c, 1] * w1 + frame[c, 2] * w2
-    if not world_frame:
-        d[0] = 0.0
-        d[1] = 0.0
-        d[2] = 1.0
-    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
-    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
-    resolution = 2.0 * float(np.int64(1) << guard)
-    return unit, pre, max(accuracy * unit, resolution)
+    unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m, frame)
+    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m,
+                                unit, far, skew, frame, o, d)
+    return unit, pre, acc_grid
 
 
 @njit(**JIT)

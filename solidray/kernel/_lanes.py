@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._chip import (CALL, JIT, chip_ray, corner_cross, grown, inverse_direction, pad_table,
-                    root_entry, slab_widen, world_unit)
+from ._chip import (CALL, JIT, corner_cross, grown, inverse_direction, pad_table,
+                    patch_in_chip, ray_in_chip, root_entry, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
                     LS_DEPTH, LS_IU, LS_IV, LS_PAIR, LS_ROWS, LS_SUBS, advance,
@@ -41,23 +41,63 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
 
 @njit(**CALL)
 def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, max_depth,
-           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane):
+           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane, shared, slot_of, c_q,
+           c_m, c_f, c_s, n_slots):
     """Prescale pair x into ``lane`` (as :func:`_chip.intersect_pair` and the start of
     ``search``).
 
     Fills ``q (3, 4, 4)``, the lane's test parameters in ``lp`` (origin moved to the entry
     point, 1/direction, padding, accuracy, the padded root box) and the pair's row
-    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.
-    ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are scratch.  Whole arrays and indices,
-    no views: in this loop a view's reference counting costs more than the arithmetic.
+    ``pf[x]`` (see the column constants); returns whether the ray meets the root box and
+    the number of patches in the cache.  ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are
+    scratch.  Whole arrays and indices, no views: in this loop a view's reference counting
+    costs more than the arithmetic.
+
+    With ``shared`` (every ray has the same direction, bit for bit) a patch's prescale
+    (:func:`_chip.patch_in_chip`, which depends on the patch and the direction only) is
+    computed once and kept in slot ``slot_of[k]`` of ``c_q`` (S, 3, 4, 4), ``c_m`` (S, 3),
+    ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew): the same bits as computing it
+    for every pair.
     """
-    unit, pre, acc_grid = chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy,
-                                   q, p, m, o, d, frame)
+    if shared:
+        s = slot_of[k]
+        if s < 0:
+            s = n_slots
+            n_slots += 1
+            slot_of[k] = s
+            unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p,
+                                            m, frame)
+            for c in range(3):
+                c_m[s, c] = m[c]
+                for i in range(4):
+                    for j in range(4):
+                        c_q[s, c, i, j] = q[c, i, j]
+                for b in range(3):
+                    c_f[s, c, b] = frame[c, b]
+            c_s[s, 0] = unit
+            c_s[s, 1] = far
+            c_s[s, 2] = skew
+        else:
+            for c in range(3):
+                m[c] = c_m[s, c]
+                for i in range(4):
+                    for j in range(4):
+                        q[c, i, j] = c_q[s, c, i, j]
+                for b in range(3):
+                    frame[c, b] = c_f[s, c, b]
+            unit = c_s[s, 0]
+            far = c_s[s, 1]
+            skew = c_s[s, 2]
+    else:
+        unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m,
+                                        frame)
+    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m,
+                                unit, far, skew, frame, o, d)
     inverse_direction(d, inv)
     # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
     t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
     if t_in > t_out:
-        return False
+        return False, n_slots
     for c in range(3):
         lp[LP_OM + c, lane] = om[c]
         lp[LP_INV + c, lane] = inv[c]
@@ -72,7 +112,7 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     for a in range(3):
         for b in range(3):
             pf[x, _FRAME + 3 * a + b] = frame[a, b]
-    return True
+    return True, n_slots
 
 
 @njit(**CALL)
@@ -95,8 +135,9 @@ def _lane_normal(g, lane, a, b, pf, x, out):
 @njit(**CALL)
 def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
                guard, accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root,
-               frame, pf, counts, qv, ls, lp):
-    """Load the next pair whose root box the ray meets into ``lane``; return the pair cursor.
+               frame, pf, counts, qv, ls, lp, shared, slot_of, c_q, c_m, c_f, c_s, n_slots):
+    """Load the next pair whose root box the ray meets into ``lane``; return the pair cursor
+    and the number of cached patches (:func:`_setup`).
 
     Pairs whose root box the ray misses count one node and are done.  ``ls[LS_PAIR, lane]``
     is left at -1 (the lane idle) when no pair is left.  ``m, o, d, inv, om, root``:
@@ -108,9 +149,11 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
         x = next_pair
         next_pair += 1
         counts[x, 0] = 1
-        if _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame, bits, guard,
-                  accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root, frame,
-                  pf, x, lp, lane):
+        hit, n_slots = _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame,
+                              bits, guard, accuracy, depth_pad, max_depth, widen, q, p, m, o,
+                              d, inv, om, root, frame, pf, x, lp, lane, shared, slot_of, c_q,
+                              c_m, c_f, c_s, n_slots)
+        if hit:
             for c in range(3):
                 for i in range(4):
                     for j in range(4):
@@ -120,13 +163,13 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
             ls[LS_IU, lane] = 0
             ls[LS_IV, lane] = 0
             ls[LS_SUBS, lane] = 0
-            return next_pair
-    return next_pair
+            return next_pair, n_slots
+    return next_pair, n_slots
 
 
 @njit(**JIT)
 def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
-                 stage_length, stages, accuracy, max_results):
+                 stage_length, stages, accuracy, max_results, shared=False):
     """All-intersections search of every ray/patch pair, eight lanes at a time.
 
     Parameters
@@ -143,6 +186,9 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         World-unit accuracy requirement, 0 for none.
     max_results : int
         A pair with more results is abandoned and flagged.
+    shared : bool
+        Every ray has the same direction, bit for bit: each patch is prescaled once
+        (:func:`_setup`), with the same results.
 
     Returns
     -------
@@ -211,13 +257,23 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     root = np.empty((2, 3))
     frame = np.empty((3, 3))
     nrm = np.empty(3)
+    # Per-patch prescales for a shared direction (slot per patch, in order of first use)
+    n_cache = min(cps.shape[0], n_pairs) if shared else 0
+    slot_of = np.full(cps.shape[0] if shared else 0, -1, np.int64)
+    c_q = np.empty((n_cache, 3, 4, 4), np.int64)
+    c_m = np.empty((n_cache, 3))
+    c_f = np.empty((n_cache, 3, 3))
+    c_s = np.empty((n_cache, 3))
+    n_slots = 0
 
     next_pair = 0
     active = 0
     for lane in range(W):
-        next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                               world_frame, bits, guard, accuracy, depth_pad, max_depth, widen,
-                               q, p, m, o, d, inv, om, root, frame, pf, counts, qv, ls, lp)
+        next_pair, n_slots = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins,
+                                        dirs, world_frame, bits, guard, accuracy, depth_pad,
+                                        max_depth, widen, q, p, m, o, d, inv, om, root, frame,
+                                        pf, counts, qv, ls, lp, shared, slot_of, c_q, c_m,
+                                        c_f, c_s, n_slots)
         if ls[LS_PAIR, lane] >= 0:
             active += 1
 
@@ -322,10 +378,11 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
             x = ls[LS_PAIR, lane]
             counts[x, 0] += 4 * ls[LS_SUBS, lane]
             counts[x, 1] += ls[LS_SUBS, lane]
-            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
-                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
-                                   ls, lp)
+            next_pair, n_slots = _take_pair(lane, next_pair, cps, pair_patch, pair_ray,
+                                            origins, dirs, world_frame, bits, guard, accuracy,
+                                            depth_pad, max_depth, widen, q, p, m, o, d, inv, om,
+                                            root, frame, pf, counts, qv, ls, lp, shared,
+                                            slot_of, c_q, c_m, c_f, c_s, n_slots)
             if ls[LS_PAIR, lane] < 0:
                 active -= 1
         if stages > 1:
