@@ -32,7 +32,7 @@ from solidray.allhits import all_hits  # noqa: E402
 from solidray.kernel import KernelConfig  # noqa: E402
 from solidray.kernel._chip import (  # noqa: E402
     intersect_pair, quadrant_tests, split_grid, workspace)
-from solidray.kernel._lanes import search_pairs  # noqa: E402
+from solidray.kernel._lanes import lane_workspace, search_pairs  # noqa: E402
 from solidray.kernel._simd import (  # noqa: E402
     CODE_ROWS, LANES, LP_ACC, LP_BOX, LP_INV, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS, LS_PAIR,
     LS_ROWS, advance, quadrant_tests as lane_tests, split_extents, take_quadrants)
@@ -42,6 +42,7 @@ from _baseline import baseline_rays  # noqa: E402
 JIT = dict(cache=True, nogil=True)
 PAPER_US = {(12, 9): 15.0, (24, 21): 140.0}
 TARGET_PER_S = 1e6
+G_BITS = KernelConfig(bits=24).guard_bits  # the datapath's guard bits at L = 24
 MAX_ANGLE = 60.0  # degrees between a ray and the surface normal where it crosses
 
 
@@ -281,7 +282,7 @@ def kernel_job(P, o, d, cfg, lanes=True):
         def run():
             _, _, c, _ = search_pairs(cps, pp, pr, o, d, world, cfg.bits, cfg.guard_bits,
                                       cfg.max_depth, cfg.stage_length, cfg.stages, 0.0,
-                                      cfg.max_results)
+                                      cfg.max_results, *lane_workspace(cfg))
             out[:, 0] = c[:, 2]
             out[:, 1] = c[:, 0]
             out[:, 2] = c[:, 1]
@@ -392,22 +393,22 @@ def prof_push(gpool, stack_q, n):
 @njit(**JIT)
 def prof_lanes(n):
     """n steps of the eight-lane SIMD pieces on one realistic lane set (hot in L1)."""
-    rng_q = np.empty((48, LANES), np.int64)
+    rng_q = np.empty((48, LANES), np.int32)
     for y in range(48):
         for lane in range(LANES):
-            rng_q[y, lane] = ((y * 7919 + lane * 104729) % (1 << 24)) << 24
+            rng_q[y, lane] = ((y * 7919 + lane * 104729) % (1 << 24)) << G_BITS
     qv = rng_q.copy()
-    gv = np.zeros((147, LANES), np.int64)
-    kb = np.zeros((24, LANES), np.int64)
+    gv = np.zeros((147, LANES), np.int32)
+    kb = np.zeros((24, LANES), np.int32)
     lp = np.zeros((LP_ROWS, LANES))
     lp[LP_BOX:LP_BOX + 3] = -1e30
     lp[LP_BOX + 3:LP_BOX + 6] = 1e30
     lp[LP_INV + 2] = 1.0
-    lp[LP_OM] = 2.0 ** 47
-    lp[LP_OM + 1] = 2.0 ** 47
+    lp[LP_OM] = 2.0 ** (23 + G_BITS)
+    lp[LP_OM + 1] = 2.0 ** (23 + G_BITS)
     lp[LP_PADLO] = 3.0
-    lp[LP_PADHI] = 3.0 + 2.0 ** 24
-    lp[LP_ACC] = 2.0 ** 25
+    lp[LP_PADHI] = 3.0 + 2.0 ** G_BITS
+    lp[LP_ACC] = 0.0
     bv = np.zeros((24, LANES))
     tv = np.zeros((8, LANES))
     code = np.zeros((CODE_ROWS, LANES), np.int64)
@@ -417,7 +418,7 @@ def prof_lanes(n):
     acc = 0
     for k in range(n):
         split_extents(qv, gv, kb)
-        lane_tests(kb, lp, 1e-15, bv, tv, code)
+        lane_tests(kb, lp, 1e-15, 2.0 ** G_BITS, bv, tv, code)
         advance(code, ls, lp, sel, 100, 3.0, True)
         take_quadrants(gv, sel, qv, bv, lp)
         acc += code[0, k % LANES]
@@ -432,7 +433,7 @@ def profile_jobs(n=200_000):
     """Callables timing n calls of each piece on a pool of 256 realistic inputs."""
     rng = np.random.default_rng(5)
     m = 256
-    L, G = 24, 24
+    L, G = 24, G_BITS
     qpool = (rng.integers(0, 1 << L, size=(m, 3, 4, 4)) << G).astype(np.int64)
     gpool = np.empty((m, 3, 7, 7), np.int64)
     h = np.empty((7, 4), np.int64)
@@ -441,7 +442,7 @@ def profile_jobs(n=200_000):
     stack_b = np.zeros((m, 3, 3))
     stack_b[:, 0, :] = -1e30
     stack_b[:, 1, :] = 1e30
-    o = np.array([0.3, 0.2, -1.0]) * 2.0 ** 48
+    o = np.array([0.3, 0.2, -1.0]) * 2.0 ** (L + G)
     d = np.array([0.1, 0.2, 1.0])
     d /= np.linalg.norm(d)
     stack_q = np.empty((64, 3, 4, 4), np.int64)

@@ -25,7 +25,7 @@ from numba import njit
 from .kernel import KernelConfig
 from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, slab_scalars, slab_widen,
                            workspace)
-from .kernel._lanes import search_pairs
+from .kernel._lanes import lane_workspace, search_pairs
 from .patchset import PatchSet
 from .tolerances import UNIT_ROUNDOFF
 
@@ -640,7 +640,7 @@ def _merge_sort(idx, tmp, ki, kf, lo, hi):
 def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx,
                 hn, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
                 world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
-                max_results, shared):
+                max_results, shared, qv, gv, kb, st_q):
     """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
 
     Culls pairs (:func:`_cull`), runs the chip on them (eight lanes at a time in all mode,
@@ -648,7 +648,8 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     mode, by :func:`_search_scalar`), and sorts.  Returns rows (ray, patch, iu, iv, depth)
     and (t_in, t_out, normal), per-ray counts (nodes, subdivisions, results, reductions)
     and the number of pairs.  ``shared``: every ray has the same direction (each patch is
-    then prescaled once per call, with the same bits).
+    then prescaled once per call, with the same bits); ``qv, gv, kb, st_q``: the lanes'
+    workspace (:func:`solidray.kernel._lanes.lane_workspace`).
     """
     pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir,
                                  haxes, hcen, hx, hn, glo, gper, gnb, gstart, gitems, origins,
@@ -663,7 +664,8 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     else:
         ri, rf, c3, overflow = search_pairs(cps, pair_patch, pair_ray, origins, dirs,
                                             world_frame, bits, guard, max_depth, stage_length,
-                                            stages, accuracy, max_results, shared)
+                                            stages, accuracy, max_results, qv, gv, kb, st_q,
+                                            shared)
         counts[:, :3] = c3
         todo = np.nonzero(overflow)[0]
         if todo.shape[0] > 0:
@@ -779,7 +781,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
         return _cast_chunk(cp, *arrays,
                            o, d, b[0], b[1], cfg.frame == "world", cfg.bits, cfg.guard_bits,
                            cfg.max_depth, cfg.stage_length, cfg.stages, acc, cfg.nearest,
-                           cfg.max_results, shared)
+                           cfg.max_results, shared, *lane_workspace(cfg))
 
     nt = min(_n_threads(threads), max(1, len(bounds)))
     if nt == 1:

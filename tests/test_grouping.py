@@ -102,7 +102,14 @@ def test_refine_off_is_chip_accuracy():
     assert len(np.unique(s.inconsistent)) < 0.02 * len(o)
     ok = np.setdiff1d(np.arange(len(o)), s.inconsistent)
     err = np.abs(span_chord(s, len(o)) - span_chord(s1, len(o)))[ok]
-    assert err.max() < 2 * 2.0 ** -21 * 1.5 * 2   # two crossings, each within a result box
+    # two crossings, each within a result box: the depth-21 subpatch (of a unit patch)
+    # and the rounding model's padding on both sides, 2**G + 3 D + pre grid units each
+    from solidray.kernel import KernelConfig
+
+    cfg = KernelConfig()
+    pad = (2.0 ** cfg.guard_bits + 3 * cfg.max_depth + 2) * 2.0 ** -(cfg.bits + cfg.guard_bits)
+    box = 2.0 ** -cfg.max_depth + 2 * pad
+    assert err.max() < 2 * box * 1.5 * 2
     assert err.max() > 1e-12                       # and the chip alone is not exact
 
 

@@ -402,13 +402,23 @@ def test_simd_split_matches_split_grid():
 
     from solidray.kernel._simd import LANES, split_extents
 
+    from solidray.kernel import NARROW_DATAPATH_BITS, WIDE_DATAPATH_BITS
+
     split = njit(lambda qv, gv, kb: split_extents(qv, gv, kb))
     rng = np.random.default_rng(23)
-    for top in (2 ** 48 - 1, 2 ** 30, 7):
-        q = rng.integers(0, top, size=(LANES, 3, 4, 4), dtype=np.int64)
-        qv = np.ascontiguousarray(q.reshape(LANES, 48).T)
-        gv = np.zeros((147, LANES), np.int64)
-        kb = np.zeros((24, LANES), np.int64)
+    # each datapath's whole range (on the 31-bit one sums of two reach 2**32 - 2: the 32-bit
+    # lanes wrap), and control points at its top, where every sum does
+    cases = [(bits, dt, top) for bits, dt in ((NARROW_DATAPATH_BITS, np.int32),
+                                              (WIDE_DATAPATH_BITS, np.int64))
+             for top in (2 ** bits, 2 ** 30, 7, -1)]
+    for bits, dt, top in cases:
+        if top > 0:
+            q = rng.integers(0, top, size=(LANES, 3, 4, 4), dtype=np.int64)
+        else:
+            q = 2 ** bits - 1 - rng.integers(0, 4, size=(LANES, 3, 4, 4), dtype=np.int64)
+        qv = np.ascontiguousarray(q.reshape(LANES, 48).T.astype(dt))
+        gv = np.zeros((147, LANES), dt)
+        kb = np.zeros((24, LANES), dt)
         split(qv, gv, kb)
         g = np.empty((3, 7, 7), np.int64)
         h = np.empty((7, 4), np.int64)
@@ -457,8 +467,9 @@ def _one_at_a_time(P, o, d, cfg):
 
 
 @pytest.mark.parametrize("cfg", CONFIGS + [KernelConfig(accuracy=1e-3),
-                                           KernelConfig(bits=16, max_depth=30)],
-                         ids=IDS + ["L24-accuracy", "L16-D30"])
+                                           KernelConfig(bits=16, max_depth=30),
+                                           KernelConfig(bits=30), KernelConfig(max_depth=24)],
+                         ids=IDS + ["L24-accuracy", "L16-D30", "L30-wide", "L24-D24-wide"])
 def test_lane_search_is_the_chips_search_bit_for_bit(cfg):
     # Random patches, rays from outside and from inside the boxes, axis-parallel rays
     rng = np.random.default_rng(29)
@@ -501,6 +512,29 @@ def test_shared_direction_prescales_each_patch_once_with_the_same_bits(frame):
     for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
         np.testing.assert_array_equal(getattr(h, f), counts[:, c])
     assert h.pairs == pairs
+
+
+def test_datapath_width_keeps_the_truncations_within_half_a_step():
+    """The 31-bit datapath (32-bit lanes) where D levels of truncation, 3 D grid units,
+    stay within half an L-bit step; the 48-bit one elsewhere.  At L = 30 the narrow one
+    would leave one guard bit: boxes padded by ~40 steps, ~80x the results per crossing."""
+    from solidray.kernel import NARROW_DATAPATH_BITS, WIDE_DATAPATH_BITS
+
+    for bits, depth, width in ((24, 21, NARROW_DATAPATH_BITS), (24, 22, WIDE_DATAPATH_BITS),
+                               (12, 9, NARROW_DATAPATH_BITS), (30, 27, WIDE_DATAPATH_BITS),
+                               (8, 16, NARROW_DATAPATH_BITS)):
+        cfg = KernelConfig(bits=bits, max_depth=depth)
+        assert cfg.datapath == width and cfg.guard_bits == width - bits
+        assert width == WIDE_DATAPATH_BITS or 6 * depth <= 2 ** cfg.guard_bits
+    # results per crossing stay few at L = 30 (one crossing per ray, as bench/kernel.py)
+    rng = np.random.default_rng(41)
+    P = bulged_patch(rng, bulge=0.4)
+    uv = rng.uniform(0.1, 0.9, (200, 2))
+    S, Su, Sv = evaluate(P, uv[:, 0], uv[:, 1])
+    n = np.cross(Su, Sv)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    h = all_hits(P, S + 2.0 * n, -n, KernelConfig(bits=30))
+    assert (h.results >= 1).all() and h.results.mean() < 4
 
 
 def test_lane_search_hands_overflowing_pairs_to_the_chips_search():

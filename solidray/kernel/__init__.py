@@ -16,7 +16,8 @@ the ray to fit the patch, :func:`_chip.align_frame`) about the patch's first con
 (so that rays of one direction share the prescale, :func:`_chip.patch_in_chip`), the
 origin goes to the patch's minimum box corner, a power of two ``s`` brings the largest extent into
 [1/2, 1), and each coordinate becomes an L-bit unsigned fixed-point number.  The software
-datapath keeps ``G = 48 - L`` guard bits below those L bits, so values are integers in
+datapath keeps ``G = W - L`` guard bits below those L bits (W = 31, or 48 where 31 would
+leave too few: :func:`config.datapath_bits`), so values are integers in
 units of ``2**-(L+G)`` of the scaled box (a *grid unit*; ``unit`` grid units per world
 length).  Five roundings happen, each bounded:
 
@@ -42,14 +43,17 @@ clipped to its parent's, which keeps the guarantee and makes boxes nest.  The sl
 widens every slab's t-interval by ``2 gamma_3`` relatively (pbrt-v4), and the world t is
 rounded outwards.  Together: **a true intersection of the float64 input patch is never
 lost**: the subpatch containing its (u, v) is hit at every level, so some result contains
-its (u, v) in its parameter box and its t in [t_in, t_out].  At L = 24 the padding is
-``2**-24 (1 + 2**-24 (3 D + ...))`` of the patch box, i.e. the quantization step itself.
+its (u, v) in its parameter box and its t in [t_in, t_out].  At L = 24 (G = 7) the
+padding is ``2**-24 (1 + 2**-7 (3 D + ...))`` of the patch box: about 1.5 quantization
+steps at D = 21.  A subpatch whose control points span under one step along every axis is
+a result whatever its depth (the chip cannot tell its parts apart).
 
 Eight lanes
 -----------
 The chip tests one subpatch at a time (:func:`_chip.search`, kept as the reference and used
 in nearest mode).  In all mode the host runs eight ray/patch pairs side by side, one per
-lane of a 512-bit vector (:func:`_lanes.search_pairs`): every step splits the eight current
+lane of a vector (:func:`_lanes.search_pairs`; control points in 32-bit lanes, one 256-bit
+register per eight values, on the 31-bit datapath, else 64-bit lanes): every step splits the eight current
 subpatches and tests their quadrants with vector instructions emitted directly
 (:mod:`_simd`, numba intrinsics: numba would not vectorize this itself), and each lane then
 goes on depth-first with its own stack.  The integer and floating-point operations are the
@@ -62,6 +66,8 @@ Entry points
 ``_lanes``; the host code that casts many rays against many patches is
 :func:`solidray.allhits.all_hits`.
 """
-from .config import DATAPATH_BITS, FRAMES, MODES, KernelConfig
+from .config import (FRAMES, MODES, NARROW_DATAPATH_BITS, WIDE_DATAPATH_BITS, KernelConfig,
+                     datapath_bits)
 
-__all__ = ["KernelConfig", "DATAPATH_BITS", "FRAMES", "MODES"]
+__all__ = ["KernelConfig", "NARROW_DATAPATH_BITS", "WIDE_DATAPATH_BITS", "datapath_bits", "FRAMES",
+           "MODES"]

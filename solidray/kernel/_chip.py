@@ -530,7 +530,8 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
         Grid units per world unit, and the frame-change error bound (grid units).
     max_depth, guard, stage_length, stages : int
     acc_grid : float
-        A hit box smaller than this (grid units) along every axis is a result.
+        A hit box smaller than this (grid units) along every axis is a result; so is one
+        whose control points span under one L-bit step (``2**G``) along every axis.
     nearest : bool
         Nearest mode: prune boxes entered beyond the nearest result's box, near-first.
     frame : (3, 3) float
@@ -562,6 +563,7 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
     widen = slab_widen()
     pad_table(max_depth, guard, stage_length, stages, pre, pad_hi, store)
     pad_lo = pre
+    step = float(np.int64(1) << guard)
     cap = res_i.shape[0]
     nodes = 1
     subdivisions = 0
@@ -617,10 +619,13 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
                     continue
                 if nearest and ti > best_out:
                     continue
-                # Termination: depth D reached, or the box is within the accuracy
+                # Termination: depth D reached, the box within the accuracy, or the
+                # control points within one L-bit step (the padded box under the step plus
+                # the padding; exact integers): the chip cannot tell their parts apart
+                thr = max(acc_grid, (step + pad_lo) + pad_hi[cd])
                 small = True
                 for c in range(3):
-                    if box[1, c] - box[0, c] >= acc_grid:
+                    if box[1, c] - box[0, c] >= thr:
                         small = False
                 if cd >= max_depth or small:
                     # World t, rounded outwards (the sum is the one rounding)
@@ -821,7 +826,8 @@ def ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m, unit,
         Bound, in grid units, on the floating-point error of the frame change between
         the ray and the patch's control points.
     acc_grid : float
-        The result size in grid units: the accuracy, but at least two L-bit steps.
+        The accuracy in grid units (0 for none).  Whatever it is, :func:`search` takes a
+        subpatch whose control points span under one L-bit step as a result.
 
     Notes
     -----
@@ -856,10 +862,7 @@ def ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m, unit,
     u = 2.0 ** -53
     g6 = 6.0 * u / (1.0 - 6.0 * u)
     pre = np.ceil((g6 * (2.0 * far + n1) + skew * (far + n1)) * unit) + 1.0
-    # Stop at the accuracy, or where the subpatch is below one L-bit quantization step
-    # (its padded box then spans under 2 steps): the chip cannot tell its parts apart
-    resolution = 2.0 * float(np.int64(1) << guard)
-    return pre, max(accuracy * unit, resolution)
+    return pre, accuracy * unit
 
 
 @njit(**CALL)

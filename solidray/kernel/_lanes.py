@@ -167,9 +167,20 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
     return next_pair, n_slots
 
 
+def lane_workspace(config):
+    """The integer arrays of :func:`search_pairs` for a :class:`KernelConfig`: the lanes'
+    control points ``qv (48, 8)``, split grids ``gv (147, 8)``, extents ``kb (24, 8)`` and
+    stacks ``st_q (8, 3 D + 1, 48)``; int32 on the 31-bit datapath, int64 on the 48-bit
+    one.  The stacks hold the full bound, 3 D + 1 entries per lane (each pop pushes at most
+    three): arrays regrown in the loop would be reference-counted at every push."""
+    dt = np.int32 if config.datapath <= 31 else np.int64
+    return (np.zeros((48, LANES), dt), np.zeros((147, LANES), dt), np.zeros((24, LANES), dt),
+            np.empty((LANES, 3 * config.max_depth + 1, 48), dt))
+
+
 @njit(**JIT)
 def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
-                 stage_length, stages, accuracy, max_results, shared=False):
+                 stage_length, stages, accuracy, max_results, qv, gv, kb, st_q, shared=False):
     """All-intersections search of every ray/patch pair, eight lanes at a time.
 
     Parameters
@@ -186,6 +197,9 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         World-unit accuracy requirement, 0 for none.
     max_results : int
         A pair with more results is abandoned and flagged.
+    qv, gv, kb, st_q : int32 or int64 arrays
+        The lanes' control points, split grids, extents and stacks
+        (:func:`lane_workspace`): int32 on the 31-bit datapath, int64 on the 48-bit one.
     shared : bool
         Every ray has the same direction, bit for bit: each patch is prescaled once
         (:func:`_setup`), with the same results.
@@ -217,6 +231,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     pad_table(max_depth, guard, stage_length, stages, 0.0, depth_pad, store)
     u = 2.0 ** -53
     widen = slab_widen()
+    step = float(np.int64(1) << guard)  # one L-bit step, grid units
 
     # The common path (one quadrant to go on with, no result) runs in `advance` when the
     # padding grows by the same step at every level (no stage stores)
@@ -227,9 +242,6 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
             fast_ok = False
 
     # Lane state: current subpatch (SIMD layout), its split and tests, and bookkeeping
-    qv = np.zeros((48, W), np.int64)
-    gv = np.zeros((147, W), np.int64)
-    kb = np.zeros((24, W), np.int64)
     lp = np.zeros((LP_ROWS, W))
     lp[LP_BOX + 3:LP_BOX + 6] = 1.0
     bv = np.zeros((24, W))
@@ -238,11 +250,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     sel = np.full(W, -1, np.int64)
     ls = np.zeros((LS_ROWS, W), np.int64)
     ls[LS_PAIR] = -1
-    # The stacks hold the full bound, 3 D + 1 entries per lane (each pop pushes at most
-    # three): arrays that could be regrown in the loop would be reference-counted at every
-    # push
-    s_cap = 3 * max_depth + 1
-    st_q = np.empty((W, s_cap, 48), np.int64)
+    s_cap = st_q.shape[1]
     st_m = np.empty((W, s_cap, 3), np.int64)
     st_b = np.empty((W, s_cap, 6))
     st_n = np.zeros(W, np.int64)
@@ -281,7 +289,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         # Split all eight current subpatches, test their quadrants, and move the lanes on
         # the common path one level down, at once
         split_extents(qv, gv, kb)
-        quadrant_tests(kb, lp, widen, bv, tv, code)
+        quadrant_tests(kb, lp, widen, step, bv, tv, code)
         slow = advance(code, ls, lp, sel, max_depth - 1, pad_step, fast_ok)
         idle = slow  # slow lanes that will pop or take a new pair
         todo = slow

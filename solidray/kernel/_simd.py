@@ -3,12 +3,16 @@
 numba does not vectorize the subdivider by itself: its arrays carry no aliasing
 information, so LLVM cannot reorder one lane's loads above another lane's stores, and
 numba ships with the SLP vectorizer off.  These two intrinsics therefore emit LLVM vector
-IR directly: every value is an ``<8 x i64>``, one lane per subpatch, and the arithmetic is
-the scalar datapath's (:func:`solidray.kernel._chip.split_grid`), lane by lane, bit for bit:
-adds, arithmetic shifts right by one (truncation), and signed min/max.
+IR directly: every control-point value is an ``<8 x i32>`` (one AVX2 register) on the
+31-bit datapath, an ``<8 x i64>`` on the 48-bit one (:mod:`solidray.kernel.config`), one
+lane per subpatch, and the arithmetic is the scalar datapath's
+(:func:`solidray.kernel._chip.split_grid`, on int64), lane by lane, bit for bit: adds,
+shifts right by one (truncation), and min/max.  The datapath is never negative, and on the
+31-bit one a value fits 31 bits and the sum of two fits 32: the 32-bit add wraps into the
+right unsigned sum, which the logical shift halves exactly.
 
-Layouts (C-contiguous int64, lanes last, ``LANES`` = 8 columns)
--------------------------------------------------------------
+Layouts (C-contiguous, lanes last, ``LANES`` = 8 columns; q, g, kb int32 or int64 alike)
+------------------------------------------------------------------------------------
 * ``q (48, 8)``: control points, row ``16 c + 4 i + j`` (coordinate c, u-index i, v-index j);
 * ``g (147, 8)``: the 7 x 7 grid of a split, row ``49 c + 7 i + j``; quadrant (a, b) is
   rows ``i`` in ``3a .. 3a+3``, ``j`` in ``3b .. 3b+3``;
@@ -35,8 +39,10 @@ from numba.core import cgutils
 from numba.core.errors import TypingError
 from numba.extending import intrinsic
 
-#: Subpatches processed side by side: one 512-bit vector of int64.
+#: Subpatches processed side by side: one 256-bit vector of int32.
 LANES = 8
+#: The integer types of the control-point rows.
+DATAPATH_TYPES = (types.int32, types.int64)
 
 LP_OM, LP_INV, LP_PADLO, LP_PADHI, LP_ACC, LP_BOX, LP_LEAF = 0, 3, 6, 7, 8, 9, 15
 LP_ROWS = 16
@@ -51,6 +57,8 @@ LS_ROWS = 5
 
 _I64 = ir.IntType(64)
 _VEC = ir.VectorType(_I64, LANES)
+_I32 = ir.IntType(32)
+_VEC32 = ir.VectorType(_I32, LANES)
 _F64 = ir.DoubleType()
 _FVEC = ir.VectorType(_F64, LANES)
 
@@ -60,13 +68,24 @@ def _check(name, arr, dtype=types.int64):
         raise TypingError(f"{name} must be a C-contiguous {dtype} array, got {arr}")
 
 
+def _check_rows(*arrs):
+    """q, g, kb: C-contiguous 2-D arrays of one of DATAPATH_TYPES, all the same."""
+    dt = arrs[0].dtype if isinstance(arrs[0], types.Array) else None
+    for arr in arrs:
+        if not (isinstance(arr, types.Array) and arr.dtype in DATAPATH_TYPES
+                and arr.dtype == dt and arr.layout == "C"):
+            raise TypingError(f"control-point rows must be C-contiguous int32 or int64 "
+                              f"arrays of one type, got {arr}")
+
+
 class _Rows:
-    """Vector loads and stores of whole rows of a (rows, LANES) int64 or float64 array."""
+    """Vector loads and stores of whole rows of a (rows, LANES) int32, int64 or float64
+    array."""
 
     def __init__(self, context, builder, aryty, value):
         self.builder = builder
         self.data = context.make_array(aryty)(context, builder, value).data
-        self.vec = _FVEC if aryty.dtype == types.float64 else _VEC
+        self.vec = {types.float64: _FVEC, types.int32: _VEC32}.get(aryty.dtype, _VEC)
 
     def _ptr(self, row):
         p = self.builder.gep(self.data, [ir.Constant(_I64, row * LANES)])
@@ -82,12 +101,13 @@ class _Rows:
 def _casteljau(b, a0, a1, a2, a3):
     """One curve split at 1/2 by adding and halving: 4 points -> 7 (as split_grid).
 
-    The halving is a *logical* shift right: the datapath's values are never negative
-    (``prescale`` quantizes ``p - m >= 0`` and every later value is an average of them), so
-    it equals split_grid's arithmetic ``>> 1`` bit for bit, and AVX2 has it for 64-bit
-    lanes (an arithmetic one it lacks, and emulates in three instructions).
+    The halving is a *logical* shift right of the sum: the datapath's values are never
+    negative (``prescale`` quantizes ``p - m >= 0`` and every later value is an average of
+    them), and in 32-bit lanes below 2**31, so the sum is below 2**32 and this equals
+    split_grid's int64 ``(a + b) >> 1`` bit for bit.  (AVX2 has no 64-bit arithmetic
+    shift; the logical one is one instruction.)
     """
-    one = ir.Constant(_VEC, [1] * LANES)
+    one = ir.Constant(a0.type, [1] * LANES)
 
     def avg(x, y):
         return b.lshr(b.add(x, y), one)
@@ -105,12 +125,11 @@ def split_extents(typingctx, q, g, kb):
     """Split eight subpatches into quadrants and take each quadrant's integer extent.
 
     ``split_extents(q, g, kb)``: reads ``q (48, 8)``, writes ``g (147, 8)`` and
-    ``kb (24, 8)`` (see the module docstring).  Lane for lane, ``g`` is exactly
+    ``kb (24, 8)``, all int32 (see the module docstring).  Lane for lane, ``g`` is exactly
     :func:`solidray.kernel._chip.split_grid` (split in u, then in v) and ``kb`` the min and
     max of each quadrant's 16 control points per coordinate.
     """
-    for name, arr in (("q", q), ("g", g), ("kb", kb)):
-        _check(name, arr)
+    _check_rows(q, g, kb)
     sig = types.void(q, g, kb)
 
     def codegen(context, builder, signature, args):
@@ -172,8 +191,7 @@ def take_quadrants(typingctx, g, sel, q, boxes, lp):
     ``sel`` is not 0, 1 or 2 gets quadrant 3: the caller overwrites lanes it did not mean
     to move.  Selects only: the values are copied exactly.
     """
-    for name, arr in (("g", g), ("q", q)):
-        _check(name, arr)
+    _check_rows(g, q)
     for name, arr in (("boxes", boxes), ("lp", lp)):
         _check(name, arr, types.float64)
     if not (isinstance(sel, types.Array) and sel.dtype == types.int64 and sel.layout == "C"
@@ -209,33 +227,36 @@ def take_quadrants(typingctx, g, sel, q, boxes, lp):
 
 
 @intrinsic
-def quadrant_tests(typingctx, kb, lp, widen, boxes, tt, code):
+def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
     """Slab tests of eight rays against the padded boxes of their four quadrants each.
 
-    ``quadrant_tests(kb, lp, widen, boxes, tt, code)`` is :func:`_chip.quadrant_tests` and
-    the accuracy test of :func:`_chip.search`, lane for lane, with the same floating-point
+    ``quadrant_tests(kb, lp, widen, step, boxes, tt, code)`` is :func:`_chip.quadrant_tests`
+    and the termination test of :func:`_chip.search` (``step``: one L-bit step, ``2**G``
+    grid units), lane for lane, with the same floating-point
     operations in the same order (numba's ``max(a, b)`` is ``b if b > a else a``), so that a
     hit's box and t-interval are the same bits.  It evaluates every axis of every quadrant
     (the scalar code stops at a quadrant's first missed axis); missed quadrants' boxes and
     t are left unspecified.
     """
-    _check("kb", kb)
+    _check_rows(kb)
     for name, arr in (("lp", lp), ("boxes", boxes), ("tt", tt)):
         _check(name, arr, types.float64)
     _check("code", code)
-    if widen != types.float64:
-        raise TypingError(f"widen must be float64, got {widen}")
-    sig = types.void(kb, lp, widen, boxes, tt, code)
+    if widen != types.float64 or step != types.float64:
+        raise TypingError(f"widen and step must be float64, got {widen}, {step}")
+    sig = types.void(kb, lp, widen, step, boxes, tt, code)
 
     def codegen(context, builder, signature, args):
         ka = _Rows(context, builder, signature.args[0], args[0])
         pa = _Rows(context, builder, signature.args[1], args[1])
-        ba = _Rows(context, builder, signature.args[3], args[3])
-        ta = _Rows(context, builder, signature.args[4], args[4])
-        ca = _Rows(context, builder, signature.args[5], args[5])
+        ba = _Rows(context, builder, signature.args[4], args[4])
+        ta = _Rows(context, builder, signature.args[5], args[5])
+        ca = _Rows(context, builder, signature.args[6], args[6])
         splat = ir.Constant(_FVEC, ir.Undefined)
+        step_v = ir.Constant(_FVEC, ir.Undefined)
         for lane in range(LANES):
             splat = builder.insert_element(splat, args[2], ir.Constant(ir.IntType(32), lane))
+            step_v = builder.insert_element(step_v, args[3], ir.Constant(ir.IntType(32), lane))
         fabs = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_FVEC, [_FVEC]),
                                               f"llvm.fabs.v{LANES}f64")
 
@@ -248,21 +269,26 @@ def quadrant_tests(typingctx, kb, lp, widen, boxes, tt, code):
         def fconst(x):
             return ir.Constant(_FVEC, [x] * LANES)
 
-        # Extents are integers in [0, 2**52) (the datapath is DATAPATH_BITS <= 52 wide and
-        # never negative): OR-ing in the exponent of 2**52 and subtracting 2**52 converts
-        # them exactly, in two vector instructions (AVX2 has no int64 -> double one).
+        # Extents to double, exactly: int32 natively; int64 (below 2**52, never negative:
+        # AVX2 has no int64 -> double) by OR-ing in the exponent of 2**52 and
+        # subtracting 2**52
+        wide = signature.args[0].dtype == types.int64
         magic_i = ir.Constant(_VEC, [0x4330000000000000] * LANES)
         magic_f = fconst(2.0 ** 52)
 
         def to_float(v):
-            return builder.fsub(builder.bitcast(builder.or_(v, magic_i), _FVEC), magic_f)
+            if wide:
+                return builder.fsub(builder.bitcast(builder.or_(v, magic_i), _FVEC), magic_f)
+            return builder.sitofp(v, _FVEC)
 
         o = [pa.load(LP_OM + c) for c in range(3)]
         inv = [pa.load(LP_INV + c) for c in range(3)]
         flat = [builder.fcmp_ordered("==", inv[c], fconst(0.0)) for c in range(3)]
         pad_lo = pa.load(LP_PADLO)
         pad_hi = pa.load(LP_PADHI)
-        acc = pa.load(LP_ACC)
+        # A result below the accuracy, or whose control points span under one L-bit step
+        # (its padded box under the step plus the padding): as _chip.search, exact integers
+        acc = fmax(pa.load(LP_ACC), builder.fadd(builder.fadd(step_v, pad_lo), pad_hi))
         leaf = builder.fcmp_ordered("!=", pa.load(LP_LEAF), fconst(0.0))
         plo = [pa.load(LP_BOX + c) for c in range(3)]
         phi = [pa.load(LP_BOX + 3 + c) for c in range(3)]

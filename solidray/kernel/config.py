@@ -4,11 +4,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-#: Width of the software datapath in bits: the L bits of a prescaled control point plus
-#: the guard bits kept below them (G = DATAPATH_BITS - L).  48 keeps every box corner an
-#: integer below 2**53 (exact in float64) and every sum in the subdivider below 2**51.
-#: The eight-lane code relies on values below 2**52 (its exact int -> float conversion).
-DATAPATH_BITS = 48
+#: Widths of the software datapath in bits: the L bits of a prescaled control point plus
+#: the guard bits kept below them (G = width - L), which absorb the subdivision's
+#: truncations (3 grid units per level, always downwards).
+#:
+#: * NARROW (31): every value below 2**31 and every sum in the subdivider below 2**32, so
+#:   the eight-lane search holds eight control-point values in one 256-bit register
+#:   (``_simd``: 32-bit lanes, the sum wrapping into its exact unsigned value before the
+#:   halving).  Used when D levels of truncation stay within half an L-bit step,
+#:   ``3 D <= 2**G / 2``: at L = 24 (G = 7), D up to 21, the paper's depth.
+#: * WIDE (48): every box corner an integer below 2**53 (exact in float64) and every sum
+#:   below 2**49; 64-bit lanes.  Used otherwise (L = 30, or D beyond L - 3), where 31 bits
+#:   would leave boxes padded by many steps.
+NARROW_DATAPATH_BITS = 31
+WIDE_DATAPATH_BITS = 48
+
+
+def datapath_bits(bits: int, max_depth: int) -> int:
+    """The datapath width for L = ``bits`` and D = ``max_depth`` (see the constants)."""
+    g = NARROW_DATAPATH_BITS - bits
+    return NARROW_DATAPATH_BITS if g >= 1 and 6 * max_depth <= 2 ** g else WIDE_DATAPATH_BITS
 
 MODES = ("all", "nearest")
 FRAMES = ("ray", "world")
@@ -29,8 +44,8 @@ class KernelConfig:
     accuracy : float, optional
         Accuracy requirement in world units: a hit subpatch whose padded box is smaller
         than this along every axis is a result even above depth D.  Whatever it is, a
-        subpatch below one L-bit quantization step of its patch's box (padded box under
-        two steps) is a result: the chip cannot tell its parts apart.
+        subpatch whose control points span under one L-bit quantization step of its
+        patch's box along every axis is a result: the chip cannot tell its parts apart.
     mode : {"all", "nearest"}
         Report every result subpatch, or only the nearest one.
     frame : {"ray", "world"}
@@ -62,6 +77,7 @@ class KernelConfig:
     max_results: int = 4096
     stages: int = 1
     guard_bits: int = field(init=False)
+    datapath: int = field(init=False)
     stage_length: int = field(init=False)
 
     def __post_init__(self):
@@ -84,7 +100,8 @@ class KernelConfig:
             raise ValueError(f"max_results must be an integer from 1 to 2**20, got {self.max_results!r}")
         if not isinstance(self.stages, int) or isinstance(self.stages, bool) or not 1 <= self.stages <= depth:
             raise ValueError(f"stages must be an integer from 1 to max_depth={depth}, got {self.stages!r}")
-        object.__setattr__(self, "guard_bits", DATAPATH_BITS - self.bits)
+        object.__setattr__(self, "datapath", datapath_bits(self.bits, depth))
+        object.__setattr__(self, "guard_bits", self.datapath - self.bits)
         object.__setattr__(self, "stage_length", -(-(depth - 1) // self.stages) + 1)
 
     @property
