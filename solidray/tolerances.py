@@ -204,8 +204,8 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  300,000 rays is
-#: 1.2-3.1 s per solid on a 2-core machine at about 4-6 us per ray (``python
-#: bench/massprops.py --tolerance 1e-6``, session 5); raise it with ``max_rays`` /
+#: 1.2-3.6 s per solid on a 2-core machine (``python bench/massprops.py --tolerance
+#: 1e-6``, sessions 5 and 6); raise it with ``max_rays`` /
 #: ``--max-rays`` for tighter tolerances: at 1e-6 and a 2M budget, 12 of the 16 models
 #: converged within 0.3-1.8M rays (4-24 s) in session 3, but loft took 146-217 s.
 MASSPROPS_MAX_RAYS = 300_000
