@@ -466,6 +466,17 @@ def _one_at_a_time(P, o, d, cfg):
     return np.array(rows).reshape(-1, 10), counts, len(pr)
 
 
+def _assert_is_the_chips_search(h, P, o, d, cfg, at_least):
+    """all_hits' results and counters are _one_at_a_time's, bit for bit."""
+    ref, counts, pairs = _one_at_a_time(P, o, d, cfg)
+    assert len(h) == ref.shape[0] > at_least
+    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
+    np.testing.assert_array_equal(got, ref)
+    for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
+        np.testing.assert_array_equal(getattr(h, f), counts[:, c])
+    assert h.pairs == pairs
+
+
 @pytest.mark.parametrize("cfg", CONFIGS + [KernelConfig(accuracy=1e-3),
                                            KernelConfig(bits=16, max_depth=30),
                                            KernelConfig(bits=30), KernelConfig(max_depth=24)],
@@ -479,14 +490,7 @@ def test_lane_search_is_the_chips_search_bit_for_bit(cfg):
     d = rng.normal(size=(80, 3))
     d[::7] = [0.0, 0.0, -1.0]
     d[3::11] = [1.0, 0.0, 0.0]
-    h = all_hits(P, o, d, cfg)
-    ref, counts, pairs = _one_at_a_time(P, o, d, cfg)
-    assert len(h) == ref.shape[0] > 100
-    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
-    np.testing.assert_array_equal(got, ref)
-    for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
-        np.testing.assert_array_equal(getattr(h, f), counts[:, c])
-    assert h.pairs == pairs
+    _assert_is_the_chips_search(all_hits(P, o, d, cfg), P, o, d, cfg, 100)
 
 
 @pytest.mark.parametrize("frame", ["ray", "world"])
@@ -504,14 +508,8 @@ def test_shared_direction_prescales_each_patch_once_with_the_same_bits(frame):
     o = targets - 4.0 * d / np.linalg.norm(d)
     dd = np.repeat(d[None], o.shape[0], axis=0)
     cfg = KernelConfig(frame=frame, max_depth=14)
-    h = all_hits(P, o, dd, cfg, threads=1, chunk=64)
-    ref, counts, pairs = _one_at_a_time(P, o, dd, cfg)
-    assert len(h) == ref.shape[0] > 300
-    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
-    np.testing.assert_array_equal(got, ref)
-    for c, f in enumerate(("nodes", "subdivisions", "results", "reduced")):
-        np.testing.assert_array_equal(getattr(h, f), counts[:, c])
-    assert h.pairs == pairs
+    _assert_is_the_chips_search(all_hits(P, o, dd, cfg, threads=1, chunk=64), P, o, dd, cfg,
+                                300)
 
 
 def test_datapath_width_keeps_the_truncations_within_half_a_step():
