@@ -230,6 +230,24 @@ def make_scene(n, seed, bulge=0.5):
     return P, np.ascontiguousarray(o), np.ascontiguousarray(d), ex
 
 
+def parallel_scene(P, n, seed):
+    """n parallel rays along the patch's normal at its centre, through points S(u, v) with
+    (u, v) uniform in [0.02, 0.98]^2, starting 2 patch sizes away (the bulged patch is a
+    height field over its base plane, so each ray crosses it once): the mass-properties
+    case, where every ray shares each patch's prescale."""
+    rng = np.random.default_rng(seed)
+    S, Su, Sv = np.empty(3), np.empty(3), np.empty(3)
+    b = [np.empty(4) for _ in range(4)]
+    _eval(P, 0.5, 0.5, S, Su, Sv, *b)
+    d = -np.cross(Su, Sv)
+    d /= np.linalg.norm(d)
+    pts = np.empty((n, 3))
+    for k, (u, v) in enumerate(rng.uniform(0.02, 0.98, size=(n, 2))):
+        _eval(P, u, v, S, Su, Sv, *b)
+        pts[k] = S
+    return np.ascontiguousarray(pts - 2.0 * d), np.ascontiguousarray(np.repeat(d[None], n, 0))
+
+
 # ---------------------------------------------------------------------------------------
 # Drivers: one compiled loop over the rays, one patch
 
@@ -580,22 +598,27 @@ def main(argv=None):
     cfg = KernelConfig(bits=24, max_depth=21)
     P1 = P[None]
     box = {}
+    scenes = {"random directions": (o, d), "parallel": parallel_scene(P, o.shape[0], 9)}
 
-    def go(th):
+    def go(th, name):
         def f():
-            box[th] = all_hits(P1, o, d, cfg, threads=th)
+            box[th, name] = all_hits(P1, *scenes[name], cfg, threads=th)
         return f
 
-    med, t = side_by_side([go(2), go(1)], rep)
-    print("| threads | rays | intersections | s (median) | intersections/s | target/s | "
+    jobs = [(th, name) for name in scenes for th in (2, 1)]
+    med, t = side_by_side([go(*j) for j in jobs], rep)
+    print("| rays | threads | rays | intersections | s (median) | intersections/s | target/s | "
           "measured/target |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    for i, th in enumerate((2, 1)):
-        nint = int((box[th].results > 0).sum())
-        print(f"| {th} | {o.shape[0]} | {nint} | {med[i]:.3f} | {nint / med[i]:.3g} | "
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for i, (th, name) in enumerate(jobs):
+        nint = int((box[th, name].results > 0).sum())
+        print(f"| {name} | {th} | {o.shape[0]} | {nint} | {med[i]:.3f} | {nint / med[i]:.3g} | "
               f"{TARGET_PER_S:.0e} | {nint / med[i] / TARGET_PER_S:.3f} |")
-    print(f"\n2-thread / 1-thread speed-up (median of per-round ratios): {ratio(t, 1, 0):.2f}. "
-          f"The machine is shared with other jobs, which caps the 2-thread figure.")
+    print(f"\n2-thread / 1-thread speed-up (median of per-round ratios): random "
+          f"{ratio(t, 1, 0):.2f}, parallel {ratio(t, 3, 2):.2f}. The machine is shared with "
+          f"other jobs, which caps the 2-thread figure.  'parallel': every ray along the "
+          f"patch's normal at its centre (the mass-properties case: each patch is prescaled "
+          f"once per call, kernel/_lanes._setup).")
 
     # 4. profile ------------------------------------------------------------------------
     print("\n## Profile: the pieces of one subdivision, in isolation (L=24 datapath)\n")
