@@ -774,8 +774,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     arrays = tree.cull_arrays()
     acc = 0.0 if cfg.accuracy is None else cfg.accuracy
     bounds = [(s, min(s + chunk, nr)) for s in range(0, nr, chunk)]
-    # Parallel rays (a mass-properties grid) share each patch's prescale
-    shared = bool(nr > 0 and (d == d[0]).all())
+    shared = _shared_direction(d)
 
     def run(b):
         return _cast_chunk(cp, *arrays,
@@ -790,6 +789,16 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
         with ThreadPoolExecutor(nt) as pool:
             parts = list(pool.map(run, bounds))
     return _gather(parts, nr)
+
+
+def _shared_direction(d) -> bool:
+    """Whether every row of ``d (R, 3)`` is the first, bit for bit (parallel rays, a
+    mass-properties grid: each patch's prescale is then shared; compared as bits, since
+    -0.0 == 0.0 but the two can give frames differing in the sign of a zero)."""
+    if d.shape[0] == 0:
+        return False
+    bits = np.ascontiguousarray(d).view(np.int64)
+    return bool((bits == bits[0]).all())
 
 
 def _gather(parts, nr) -> Hits:

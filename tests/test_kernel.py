@@ -512,6 +512,34 @@ def test_shared_direction_prescales_each_patch_once_with_the_same_bits(frame):
                                 300)
 
 
+def test_shared_direction_is_detected_bit_for_bit_and_caches_per_patch():
+    """all_hits takes the cached path for parallel rays only (rows equal as bits), and the
+    cached search_pairs is the per-pair one, on pairs that revisit patches in any order."""
+    from solidray.allhits import _shared_direction, check_rays
+    from solidray.kernel._lanes import lane_workspace, search_pairs
+
+    d = np.repeat([[0.3, -0.5, 0.8]], 5, axis=0)
+    assert _shared_direction(d)
+    d2 = d.copy()
+    d2[3, 0] = np.nextafter(d2[3, 0], 1.0)
+    z = np.array([[0.0, 0.6, 0.8], [-0.0, 0.6, 0.8]])
+    assert not _shared_direction(d2) and not _shared_direction(z)
+    assert not _shared_direction(np.zeros((0, 3)))
+    rng = np.random.default_rng(37)
+    P = np.stack([bulged_patch(rng, bulge=0.6) @ random_rotation(rng).T for _ in range(4)])
+    o = rng.uniform(-0.5, 0.5, (300, 3)) - 3.0 * d[0]
+    o, dd = check_rays(o, np.repeat(d[:1], 300, axis=0))
+    pair_patch = rng.integers(0, 4, 1200)
+    pair_ray = rng.integers(0, 300, 1200)
+    cfg = KernelConfig(max_depth=12)
+    out = [search_pairs(P, pair_patch, pair_ray, o, dd, False, cfg.bits, cfg.guard_bits,
+                        cfg.max_depth, cfg.stage_length, cfg.stages, 0.0, cfg.max_results,
+                        *lane_workspace(cfg), sh) for sh in (False, True)]
+    assert out[0][0].shape[0] > 100
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_datapath_width_keeps_the_truncations_within_half_a_step():
     """The 31-bit datapath (32-bit lanes) where D levels of truncation, 3 D grid units,
     stay within half an L-bit step; the 48-bit one elsewhere.  At L = 30 the narrow one

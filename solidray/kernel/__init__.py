@@ -33,8 +33,8 @@ length).  Five roundings happen, each bounded:
 4. Stage stores (only with ``stages > 1``): control points stored back to L bits are
    truncated, adding less than ``2**G`` each time.
 5. Moving the ray origin to its entry point on the patch's box: at most
-   ``2 u (|o| + t |d|)`` per coordinate, in the world frame only (it is exact in the ray
-   frame, where it moves the third coordinate alone).
+   ``2 u (|o| + t |d|)`` per coordinate that moves (in the ray frame the third alone; the
+   lateral position is exact).
 
 Because the roundings are one-sided, a subpatch's box is padded by ``pre`` (+ move)
 downwards and by ``pre + 2**G + E_d`` (+ stores, + move) upwards; the exact subpatch lies in

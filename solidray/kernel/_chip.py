@@ -729,8 +729,8 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
     t_in, t_out : float
         The slab interval (t_in > t_out: a miss, and the outputs are incomplete).
     move_pad : float
-        Bound on the move's rounding, ``2 u (|o| + t |d|)`` per coordinate rounded up (0 in
-        the ray frame, where the move is exact).
+        Bound on the move's rounding, ``2 u (|o| + t |d|)`` per coordinate with a non-zero
+        direction component, rounded up (in the ray frame only the third coordinate moves).
     """
     u = 2.0 ** -53
     for c in range(3):

@@ -41,30 +41,26 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
 
 @njit(**CALL)
 def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, max_depth,
-           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane, shared, slot_of, c_q,
-           c_m, c_f, c_s, n_slots):
+           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane, shared, pair_slot, c_q,
+           c_m, c_f, c_s):
     """Prescale pair x into ``lane`` (as :func:`_chip.intersect_pair` and the start of
     ``search``).
 
     Fills ``q (3, 4, 4)``, the lane's test parameters in ``lp`` (origin moved to the entry
     point, 1/direction, padding, accuracy, the padded root box) and the pair's row
-    ``pf[x]`` (see the column constants); returns whether the ray meets the root box and
-    the number of patches in the cache.  ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are
+    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.  ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are
     scratch.  Whole arrays and indices, no views: in this loop a view's reference counting
     costs more than the arithmetic.
 
     With ``shared`` (every ray has the same direction, bit for bit) a patch's prescale
     (:func:`_chip.patch_in_chip`, which depends on the patch and the direction only) is
-    computed once and kept in slot ``slot_of[k]`` of ``c_q`` (S, 3, 4, 4), ``c_m`` (S, 3),
-    ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew): the same bits as computing it
-    for every pair.
+    computed once and kept in the pair's slot ``pair_slot[x]`` (one per patch) of ``c_q``
+    (S, 3, 4, 4), ``c_m`` (S, 3), ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew; unit
+    0 while the slot is empty): the same bits as computing it for every pair.
     """
     if shared:
-        s = slot_of[k]
-        if s < 0:
-            s = n_slots
-            n_slots += 1
-            slot_of[k] = s
+        s = pair_slot[x]
+        if c_s[s, 0] == 0.0:
             unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p,
                                             m, frame)
             for c in range(3):
@@ -97,7 +93,7 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
     t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
     if t_in > t_out:
-        return False, n_slots
+        return False
     for c in range(3):
         lp[LP_OM + c, lane] = om[c]
         lp[LP_INV + c, lane] = inv[c]
@@ -112,7 +108,7 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     for a in range(3):
         for b in range(3):
             pf[x, _FRAME + 3 * a + b] = frame[a, b]
-    return True, n_slots
+    return True
 
 
 @njit(**CALL)
@@ -135,9 +131,9 @@ def _lane_normal(g, lane, a, b, pf, x, out):
 @njit(**CALL)
 def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
                guard, accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root,
-               frame, pf, counts, qv, ls, lp, shared, slot_of, c_q, c_m, c_f, c_s, n_slots):
-    """Load the next pair whose root box the ray meets into ``lane``; return the pair cursor
-    and the number of cached patches (:func:`_setup`).
+               frame, pf, counts, qv, ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s):
+    """Load the next pair whose root box the ray meets into ``lane``; return the pair
+    cursor.
 
     Pairs whose root box the ray misses count one node and are done.  ``ls[LS_PAIR, lane]``
     is left at -1 (the lane idle) when no pair is left.  ``m, o, d, inv, om, root``:
@@ -149,11 +145,9 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
         x = next_pair
         next_pair += 1
         counts[x, 0] = 1
-        hit, n_slots = _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame,
-                              bits, guard, accuracy, depth_pad, max_depth, widen, q, p, m, o,
-                              d, inv, om, root, frame, pf, x, lp, lane, shared, slot_of, c_q,
-                              c_m, c_f, c_s, n_slots)
-        if hit:
+        if _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame, bits, guard,
+                  accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root, frame,
+                  pf, x, lp, lane, shared, pair_slot, c_q, c_m, c_f, c_s):
             for c in range(3):
                 for i in range(4):
                     for j in range(4):
@@ -163,8 +157,8 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
             ls[LS_IU, lane] = 0
             ls[LS_IV, lane] = 0
             ls[LS_SUBS, lane] = 0
-            return next_pair, n_slots
-    return next_pair, n_slots
+            return next_pair
+    return next_pair
 
 
 def lane_workspace(config):
@@ -215,6 +209,8 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     overflow : (n,) bool
         Pairs abandoned for exceeding ``max_results`` (their rows are not in ``res_*``).
     """
+    if qv.itemsize == 4 and bits + guard > 31:
+        raise ValueError("int32 lanes need the 31-bit datapath (lane_workspace(config))")
     n_pairs = pair_patch.shape[0]
     W = LANES
     counts = np.zeros((n_pairs, 3), np.int64)
@@ -265,23 +261,29 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     root = np.empty((2, 3))
     frame = np.empty((3, 3))
     nrm = np.empty(3)
-    # Per-patch prescales for a shared direction (slot per patch, in order of first use)
-    n_cache = min(cps.shape[0], n_pairs) if shared else 0
-    slot_of = np.full(cps.shape[0] if shared else 0, -1, np.int64)
+    # Per-patch prescales for a shared direction: a slot per distinct patch of these pairs
+    # (by sorting them: the work does not grow with the whole patch set)
+    pair_slot = np.zeros(n_pairs if shared else 0, np.int64)
+    n_cache = 0
+    if shared and n_pairs > 0:
+        by_patch = np.argsort(pair_patch)
+        for y in range(n_pairs):
+            if y > 0 and pair_patch[by_patch[y]] != pair_patch[by_patch[y - 1]]:
+                n_cache += 1
+            pair_slot[by_patch[y]] = n_cache
+        n_cache += 1
     c_q = np.empty((n_cache, 3, 4, 4), np.int64)
     c_m = np.empty((n_cache, 3))
     c_f = np.empty((n_cache, 3, 3))
-    c_s = np.empty((n_cache, 3))
-    n_slots = 0
+    c_s = np.zeros((n_cache, 3))
 
     next_pair = 0
     active = 0
     for lane in range(W):
-        next_pair, n_slots = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins,
-                                        dirs, world_frame, bits, guard, accuracy, depth_pad,
-                                        max_depth, widen, q, p, m, o, d, inv, om, root, frame,
-                                        pf, counts, qv, ls, lp, shared, slot_of, c_q, c_m,
-                                        c_f, c_s, n_slots)
+        next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                               world_frame, bits, guard, accuracy, depth_pad, max_depth, widen,
+                               q, p, m, o, d, inv, om, root, frame, pf, counts, qv, ls, lp,
+                               shared, pair_slot, c_q, c_m, c_f, c_s)
         if ls[LS_PAIR, lane] >= 0:
             active += 1
 
@@ -386,11 +388,10 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
             x = ls[LS_PAIR, lane]
             counts[x, 0] += 4 * ls[LS_SUBS, lane]
             counts[x, 1] += ls[LS_SUBS, lane]
-            next_pair, n_slots = _take_pair(lane, next_pair, cps, pair_patch, pair_ray,
-                                            origins, dirs, world_frame, bits, guard, accuracy,
-                                            depth_pad, max_depth, widen, q, p, m, o, d, inv, om,
-                                            root, frame, pf, counts, qv, ls, lp, shared,
-                                            slot_of, c_q, c_m, c_f, c_s, n_slots)
+            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
+                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
+                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
             if ls[LS_PAIR, lane] < 0:
                 active -= 1
         if stages > 1:

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 #:   the eight-lane search holds eight control-point values in one 256-bit register
 #:   (``_simd``: 32-bit lanes, the sum wrapping into its exact unsigned value before the
 #:   halving).  Used when D levels of truncation stay within half an L-bit step,
-#:   ``3 D <= 2**G / 2``: at L = 24 (G = 7), D up to 21, the paper's depth.
+#:   ``3 D <= 2**G / 2``: every allowed D (up to 2 L) for L <= 22; L = 23 up to D = 42;
+#:   L = 24 (G = 7) up to D = 21, the paper's depth; L = 25 to 28 only up to D = 10, 5, 2, 1.
 #: * WIDE (48): every box corner an integer below 2**53 (exact in float64) and every sum
-#:   below 2**49; 64-bit lanes.  Used otherwise (L = 30, or D beyond L - 3), where 31 bits
-#:   would leave boxes padded by many steps.
+#:   below 2**49; 64-bit lanes.  Used otherwise (always for L >= 29), where 31 bits would
+#:   leave boxes padded by many steps.
 NARROW_DATAPATH_BITS = 31
 WIDE_DATAPATH_BITS = 48
 
