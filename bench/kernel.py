@@ -447,6 +447,26 @@ def prof_lanes(n):
     return acc
 
 
+def simd_instructions():
+    """Instructions in the compiled eight-lane split and tests, per datapath width (counted
+    in numba's assembly of one call each: what a lane-step executes, straight-line)."""
+    out = {}
+    for dt in (np.int32, np.int64):
+        split = njit(lambda q, g, k: split_extents(q, g, k))
+        tests = njit(lambda k, lp, w, s, b, t, c: lane_tests(k, lp, w, s, b, t, c))
+        split(np.zeros((48, LANES), dt), np.zeros((147, LANES), dt), np.zeros((24, LANES), dt))
+        tests(np.zeros((24, LANES), dt), np.zeros((LP_ROWS, LANES)), 1e-15, 128.0,
+              np.zeros((24, LANES)), np.zeros((8, LANES)), np.zeros((CODE_ROWS, LANES), np.int64))
+        counts = []
+        for f in (split, tests):
+            asm = f.inspect_asm(f.signatures[0])
+            counts.append(sum(1 for line in asm.splitlines()
+                              if line.strip() and not line.strip().startswith((".", "#"))
+                              and not line.strip().endswith(":")))
+        out[np.dtype(dt).name] = counts
+    return out
+
+
 def profile_jobs(n=200_000):
     """Callables timing n calls of each piece on a pool of 256 realistic inputs."""
     rng = np.random.default_rng(5)
@@ -607,7 +627,7 @@ def main(argv=None):
 
     jobs = [(th, name) for name in scenes for th in (2, 1)]
     med, t = side_by_side([go(*j) for j in jobs], rep)
-    print("| rays | threads | rays | intersections | s (median) | intersections/s | target/s | "
+    print("| scene | threads | rays | intersections | s (median) | intersections/s | target/s | "
           "measured/target |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for i, (th, name) in enumerate(jobs):
@@ -675,6 +695,10 @@ def main(argv=None):
     print(f"| rest (scalar lane work: results, normals, pushes, pops, branches) | "
           f"{rest * 1e9:.1f} | {rest / per_sub:.0%} |")
     print(f"| **whole eight-lane kernel, L=24 D=21** | **{per_sub * 1e9:.1f}** | 100% |")
+    ins = simd_instructions()
+    print("\nInstructions per eight-lane step (compiled assembly): "
+          + "; ".join(f"{k} lanes ({'31' if k == 'int32' else '48'}-bit datapath): split_extents "
+                      f"{v[0]}, quadrant_tests {v[1]}" for k, v in ins.items()) + ".")
     print(f"\ntotal benchmark wall time {time.perf_counter() - t_start:.0f} s")
 
 

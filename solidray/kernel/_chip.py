@@ -805,8 +805,8 @@ def patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m, frame):
 
 
 @njit(**CALL)
-def ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m, unit, far, skew,
-                frame, o, d):
+def ray_in_chip(cps, k, origins, dirs, r, world_frame, accuracy, m, unit, far, skew, frame, o,
+                d):
     """Put ray ``r`` in the chip frame of a patch prescaled by :func:`patch_in_chip`.
 
     Parameters
@@ -895,8 +895,8 @@ def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p,
         As :func:`ray_in_chip`.
     """
     unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m, frame)
-    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m,
-                                unit, far, skew, frame, o, d)
+    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, accuracy, m, unit, far,
+                                skew, frame, o, d)
     return unit, pre, acc_grid
 
 

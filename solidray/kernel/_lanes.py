@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .config import NARROW_DATAPATH_BITS
 from ._chip import (CALL, JIT, corner_cross, grown, inverse_direction, pad_table,
                     patch_in_chip, ray_in_chip, root_entry, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
@@ -48,9 +49,9 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
 
     Fills ``q (3, 4, 4)``, the lane's test parameters in ``lp`` (origin moved to the entry
     point, 1/direction, padding, accuracy, the padded root box) and the pair's row
-    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.  ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are
-    scratch.  Whole arrays and indices, no views: in this loop a view's reference counting
-    costs more than the arithmetic.
+    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.
+    ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are scratch.  Whole arrays and indices, no
+    views: in this loop a view's reference counting costs more than the arithmetic.
 
     With ``shared`` (every ray has the same direction, bit for bit) a patch's prescale
     (:func:`_chip.patch_in_chip`, which depends on the patch and the direction only) is
@@ -87,8 +88,8 @@ def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_p
     else:
         unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m,
                                         frame)
-    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, guard, accuracy, m,
-                                unit, far, skew, frame, o, d)
+    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, accuracy, m, unit, far,
+                                skew, frame, o, d)
     inverse_direction(d, inv)
     # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
     t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
@@ -167,7 +168,7 @@ def lane_workspace(config):
     stacks ``st_q (8, 3 D + 1, 48)``; int32 on the 31-bit datapath, int64 on the 48-bit
     one.  The stacks hold the full bound, 3 D + 1 entries per lane (each pop pushes at most
     three): arrays regrown in the loop would be reference-counted at every push."""
-    dt = np.int32 if config.datapath <= 31 else np.int64
+    dt = np.int32 if config.datapath == NARROW_DATAPATH_BITS else np.int64
     return (np.zeros((48, LANES), dt), np.zeros((147, LANES), dt), np.zeros((24, LANES), dt),
             np.empty((LANES, 3 * config.max_depth + 1, 48), dt))
 
@@ -209,7 +210,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     overflow : (n,) bool
         Pairs abandoned for exceeding ``max_results`` (their rows are not in ``res_*``).
     """
-    if qv.itemsize == 4 and bits + guard > 31:
+    if qv.itemsize == 4 and bits + guard > NARROW_DATAPATH_BITS:
         raise ValueError("int32 lanes need the 31-bit datapath (lane_workspace(config))")
     n_pairs = pair_patch.shape[0]
     W = LANES

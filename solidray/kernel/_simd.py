@@ -125,9 +125,9 @@ def split_extents(typingctx, q, g, kb):
     """Split eight subpatches into quadrants and take each quadrant's integer extent.
 
     ``split_extents(q, g, kb)``: reads ``q (48, 8)``, writes ``g (147, 8)`` and
-    ``kb (24, 8)``, all int32 or all int64 (see the module docstring).  Lane for lane, ``g`` is exactly
-    :func:`solidray.kernel._chip.split_grid` (split in u, then in v) and ``kb`` the min and
-    max of each quadrant's 16 control points per coordinate.
+    ``kb (24, 8)``, all int32 or all int64 (see the module docstring).  Lane for lane, ``g``
+    is exactly :func:`solidray.kernel._chip.split_grid` (split in u, then in v) and ``kb``
+    the min and max of each quadrant's 16 control points per coordinate.
     """
     _check_rows(q, g, kb)
     sig = types.void(q, g, kb)
