@@ -9,8 +9,8 @@ into the chip's frame, runs the chip's search (eight pairs side by side in all m
 and returns every result subpatch as flat parallel arrays sorted by (ray, t_in).
 
 The work is split into chunks of rays; each chunk is one compiled, GIL-free call, and the
-chunks run on a thread pool.  Chunks are concatenated in ray order, so the output is the
-same bits whatever the number of threads.
+chunks run on a thread pool.  Each chunk's rows are copied to its offset in the output,
+in ray order, so the output is the same bits whatever the number of threads.
 """
 from __future__ import annotations
 
@@ -154,20 +154,64 @@ def check_rays(origins, directions):
             d = np.broadcast_to(d, o.shape)
         else:
             raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
-    for name, arr in (("origins", o), ("directions", d)):
-        if not np.all(np.isfinite(arr)):
-            bad = int(np.argwhere(~np.isfinite(arr).all(axis=1))[0, 0])
-            raise ValueError(f"{name} contain NaN or inf (first at ray {bad})")
-    # Normalize without overflow: scale by the largest component first
-    big = np.abs(d).max(axis=1)
-    if np.any(big == 0.0):
-        raise ValueError(f"direction of ray {int(np.argmax(big == 0.0))} is zero")
-    ds = d / big[:, None]
-    n = np.sqrt((ds * ds).sum(axis=1))
-    with np.errstate(over="ignore"):
-        unit = np.abs((d * d).sum(axis=1) - 1.0) <= 12.0 * UNIT_ROUNDOFF
-    du = np.where(unit[:, None], d, ds / n[:, None])
-    return np.ascontiguousarray(o), np.ascontiguousarray(du)
+    o = np.ascontiguousarray(o)
+    bad = _first_nonfinite(o)
+    if bad >= 0:
+        raise ValueError(f"origins contain NaN or inf (first at ray {bad})")
+    if d.shape[0] > 1 and d.strides[0] == 0:
+        # one direction for every ray: normalize it once
+        du, bad, zero = _unit_rows(np.ascontiguousarray(d[:1]), 12.0 * UNIT_ROUNDOFF)
+        du = np.repeat(du, o.shape[0], axis=0)
+    else:
+        du, bad, zero = _unit_rows(np.ascontiguousarray(d), 12.0 * UNIT_ROUNDOFF)
+    if bad >= 0:
+        raise ValueError(f"directions contain NaN or inf (first at ray {bad})")
+    if zero >= 0:
+        raise ValueError(f"direction of ray {zero} is zero")
+    return o, du
+
+
+@njit(**JIT)
+def _first_nonfinite(a):
+    """Index of the first row of ``a (n, 3)`` holding NaN or inf, or -1."""
+    for r in range(a.shape[0]):
+        for c in range(3):
+            if not math.isfinite(a[r, c]):
+                return r
+    return -1
+
+
+@njit(**JIT)
+def _unit_rows(d, unit_tol):
+    """:func:`check_rays`' normalization of ``d (n, 3)``, one pass.
+
+    Returns (unit directions (n, 3), first row with NaN or inf or -1, first zero row or
+    -1).  The sums run left to right, as numpy's ``(d * d).sum(axis=1)`` does, and without
+    fused multiply-adds (numba is not given fastmath): the same bits as the array form.
+    """
+    n = d.shape[0]
+    out = np.empty((n, 3))
+    for r in range(n):
+        a0, a1, a2 = d[r, 0], d[r, 1], d[r, 2]
+        if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+            return out, r, -1
+    for r in range(n):
+        a0, a1, a2 = d[r, 0], d[r, 1], d[r, 2]
+        # Normalize without overflow: scale by the largest component first
+        big = max(abs(a0), abs(a1), abs(a2))
+        if big == 0.0:
+            return out, -1, r
+        if abs((a0 * a0 + a1 * a1) + a2 * a2 - 1.0) <= unit_tol:
+            out[r, 0] = a0
+            out[r, 1] = a1
+            out[r, 2] = a2
+        else:
+            b0, b1, b2 = a0 / big, a1 / big, a2 / big
+            ln = math.sqrt((b0 * b0 + b1 * b1) + b2 * b2)
+            out[r, 0] = b0 / ln
+            out[r, 1] = b1 / ln
+            out[r, 2] = b2 / ln
+    return out, -1, -1
 
 
 # ---------------------------------------------------------------------------------------
@@ -784,11 +828,10 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
 
     nt = min(_n_threads(threads), max(1, len(bounds)))
     if nt == 1:
-        parts = [run(b) for b in bounds]
-    else:
-        with ThreadPoolExecutor(nt) as pool:
-            parts = list(pool.map(run, bounds))
-    return _gather(parts, nr)
+        return _gather([run(b) for b in bounds], bounds, nr, 1, map)
+    with ThreadPoolExecutor(nt) as pool:
+        parts = list(pool.map(run, bounds))
+        return _gather(parts, bounds, nr, nt, pool.map)
 
 
 def _shared_direction(d) -> bool:
@@ -801,50 +844,63 @@ def _shared_direction(d) -> bool:
     return bool((bits == bits[0]).all())
 
 
-def _gather(parts, nr) -> Hits:
-    # Chunks are sorted within and follow each other in ray order: concatenate
-    if parts:
-        oi = np.concatenate([p[0] for p in parts])
-        of = np.concatenate([p[1] for p in parts])
-        cnt = np.concatenate([p[2] for p in parts])
-        pairs = int(sum(p[3] for p in parts))
-    else:
-        oi = np.zeros((0, 5), np.int64)
-        of = np.zeros((0, 5))
-        cnt = np.zeros((0, 4), np.int64)
-        pairs = 0
-    ray, patch, depth, uv, tt, normal = _columns(oi, of)
-    return Hits(ray=ray, patch=patch, u0=uv[0], u1=uv[1], v0=uv[2], v1=uv[3], t_in=tt[0],
-                t_out=tt[1], depth=depth, normal=normal, nodes=cnt[:, 0].copy(),
-                subdivisions=cnt[:, 1].copy(), results=cnt[:, 2].copy(), reduced=cnt[:, 3].copy(),
-                pairs=pairs)
-
-
-@njit(**JIT)
-def _columns(oi, of):
-    """The result rows as Hits' columns, in one pass: ray, patch, depth (n,) int, (u0, u1,
-    v0, v1) (4, n), (t_in, t_out) (2, n) and normal (n, 3); the parameter box of a result
-    at depth k and index (iu, iv) is ``[iu, iu + 1] 2**-k`` by ``[iv, iv + 1] 2**-k``."""
-    n = oi.shape[0]
+def _gather(parts, bounds, nr, nt, mapper) -> Hits:
+    """The chunks' rows as Hits' columns.  Chunks are sorted within and follow each other
+    in ray order, so each is copied to its offset in the output: ``nt`` tasks of
+    contiguous chunks (about equal rows each) run through ``mapper``, each a compiled,
+    GIL-free copy per chunk (the copies write disjoint rows: any split gives the same
+    bits)."""
+    sizes = np.array([p[0].shape[0] for p in parts], np.int64)
+    off = np.zeros(len(parts) + 1, np.int64)
+    np.cumsum(sizes, out=off[1:])
+    n = int(off[-1])
     ray = np.empty(n, np.int64)
     patch = np.empty(n, np.int64)
     depth = np.empty(n, np.int64)
     uv = np.empty((4, n))
     tt = np.empty((2, n))
     normal = np.empty((n, 3))
-    for y in range(n):
-        size = math.ldexp(1.0, -oi[y, 4])
-        ray[y] = oi[y, 0]
-        patch[y] = oi[y, 1]
-        depth[y] = oi[y, 4]
-        u0 = oi[y, 2] * size
-        v0 = oi[y, 3] * size
+    cnt = np.zeros((4, nr), np.int64)
+    # Split the chunks into nt runs of about n / nt rows (plus one per ray, for counters)
+    cuts = [0, len(parts)]
+    if len(parts) > 1 and nt > 1:
+        load = np.cumsum(sizes + np.array([b[1] - b[0] for b in bounds], np.int64))
+        cuts[1:1] = [int(np.searchsorted(load, load[-1] * k / nt)) + 1 for k in range(1, nt)]
+
+    def copy(k):
+        for c in range(cuts[k], max(cuts[k], cuts[k + 1])):
+            oi, of, cc, _ = parts[c]
+            _columns(oi, of, cc, off[c], bounds[c][0], ray, patch, depth, uv, tt, normal, cnt)
+
+    list(mapper(copy, range(len(cuts) - 1)))
+    return Hits(ray=ray, patch=patch, u0=uv[0], u1=uv[1], v0=uv[2], v1=uv[3], t_in=tt[0],
+                t_out=tt[1], depth=depth, normal=normal, nodes=cnt[0], subdivisions=cnt[1],
+                results=cnt[2], reduced=cnt[3], pairs=int(sum(p[3] for p in parts)))
+
+
+@njit(**JIT)
+def _columns(oi, of, cc, y0, r0, ray, patch, depth, uv, tt, normal, cnt):
+    """Copy one chunk's result rows ``oi (k, 5) int, of (k, 5) float`` to Hits' columns
+    from row ``y0`` (ray, patch, depth (n,) int, (u0, u1, v0, v1) (4, n), (t_in, t_out)
+    (2, n), normal (n, 3)) and its per-ray counters ``cc (m, 4)`` to ``cnt (4, R)`` from
+    ray ``r0``; the parameter box of a result at depth k and index (iu, iv) is
+    ``[iu, iu + 1] 2**-k`` by ``[iv, iv + 1] 2**-k``."""
+    for x in range(oi.shape[0]):
+        y = y0 + x
+        size = math.ldexp(1.0, -oi[x, 4])
+        ray[y] = oi[x, 0]
+        patch[y] = oi[x, 1]
+        depth[y] = oi[x, 4]
+        u0 = oi[x, 2] * size
+        v0 = oi[x, 3] * size
         uv[0, y] = u0
         uv[1, y] = u0 + size
         uv[2, y] = v0
         uv[3, y] = v0 + size
-        tt[0, y] = of[y, 0]
-        tt[1, y] = of[y, 1]
+        tt[0, y] = of[x, 0]
+        tt[1, y] = of[x, 1]
         for c in range(3):
-            normal[y, c] = of[y, 2 + c]
-    return ray, patch, depth, uv, tt, normal
+            normal[y, c] = of[x, 2 + c]
+    for r in range(cc.shape[0]):
+        for c in range(4):
+            cnt[c, r0 + r] = cc[r, c]
