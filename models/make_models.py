@@ -142,6 +142,106 @@ PLAIN_GAUSS = {
 }
 
 
+#: Freeform models whose reference comes from the divergence theorem on OCCT's own exact
+#: surfaces (:func:`divergence_props`), because both of OCCT's volume integrators are
+#: measurably wrong on them.
+DIVERGENCE = {
+    "loft": "OCCT's adaptive Eps variant is off by 8.8e-5 in int y^2 dV (3.4e-5 of the largest "
+            "principal moment) and its plain Gauss variant by 3.7e-4 in the volume; the "
+            "fluxes along x and along y agree to 6e-16, the volume equals the Eps variant's "
+            "to 2e-16, and trimesh on OCCT's 1e-3, 3e-4, 1e-4 mm tessellations approaches "
+            "these values (Ixx 4863930, 4863975, 4863994 against 4864003 here and 4864114 "
+            "from the Eps variant)",
+}
+
+
+def _face_flux(face, shift, axis):
+    """Ten moments of the solid from one face: the flux of ``F = e_axis x_axis^(a+1)
+    x_j^b x_k^c / (a+1)`` (div F = the monomial) for each of 1, x, y, z, x^2, y^2, z^2, xy,
+    yz, zx, over ``face`` moved by ``-shift``.
+
+    A plane with no ``axis`` component in its normal contributes exactly 0.  Any other face
+    must be a polynomial B-spline on its whole (untrimmed) knot rectangle: a tensor Gauss
+    rule per knot span, with enough points for the integrand's degree (5 p - 1 per
+    parameter for a degree-p patch), is then exact to rounding."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepTools import BRepTools
+    from OCP.TopAbs import TopAbs_REVERSED
+    from OCP.gp import gp_Pnt as P_, gp_Vec as V_
+    ad = BRepAdaptor_Surface(face)
+    if ad.GetType() == GeomAbs_Plane:
+        n = ad.Plane().Axis().Direction().Coord()
+        if n[axis] == 0.0:
+            return np.zeros(10)
+        raise ValueError("a plane crossed by the flux axis: not supported")
+    surf = BRep_Tool.Surface_s(face)
+    if not isinstance(surf, Geom_BSplineSurface) or surf.IsURational() or surf.IsVRational():
+        raise ValueError(f"face of type {type(surf).__name__}: not supported")
+    u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
+    b = surf.Bounds()
+    if max(abs(u0 - b[0]), abs(u1 - b[1]), abs(v0 - b[2]), abs(v1 - b[3])) > 1e-12:
+        raise ValueError("a trimmed B-spline face: not supported")
+    sign = -1.0 if face.Orientation() == TopAbs_REVERSED else 1.0
+    ku = [surf.UKnot(i) for i in range(1, surf.NbUKnots() + 1)]
+    kv = [surf.VKnot(i) for i in range(1, surf.NbVKnots() + 1)]
+    gu = np.polynomial.legendre.leggauss((5 * surf.UDegree()) // 2 + 2)
+    gv = np.polynomial.legendre.leggauss((5 * surf.VDegree()) // 2 + 2)
+    j, k = [c for c in range(3) if c != axis]
+    ex = np.zeros((10, 3), int)   # exponents of x, y, z per moment
+    ex[1:4] = np.eye(3, dtype=int)
+    ex[4:7] = 2 * np.eye(3, dtype=int)
+    ex[7], ex[8], ex[9] = (1, 1, 0), (0, 1, 1), (1, 0, 1)
+    out = np.zeros(10)
+    pt, du, dv = P_(), V_(), V_()
+    for a, b_ in zip(ku[:-1], ku[1:]):
+        for c, d in zip(kv[:-1], kv[1:]):
+            for x, wx in zip(*gu):
+                u = 0.5 * (a + b_) + 0.5 * (b_ - a) * x
+                for y, wy in zip(*gv):
+                    v = 0.5 * (c + d) + 0.5 * (d - c) * y
+                    surf.D1(u, v, pt, du, dv)
+                    q = np.array(pt.Coord()) - shift
+                    nx = sign * np.cross(du.Coord(), dv.Coord())[axis]
+                    w = 0.25 * (b_ - a) * (d - c) * wx * wy * nx
+                    for m in range(10):
+                        e = ex[m]
+                        out[m] += w * q[axis] ** (e[axis] + 1) / (e[axis] + 1) \
+                            * q[j] ** e[j] * q[k] ** e[k]
+    return out
+
+
+def divergence_props(solids, name) -> dict:
+    """Mass properties from the divergence theorem on OCCT's exact faces (see
+    :data:`DIVERGENCE` and :func:`_face_flux`), the flux taken along x; the flux along y
+    must agree to 1e-11 of each moment's scale, or this raises."""
+    solids = list(solids)
+    shift = np.array(_reference_point(solids).Coord())
+    res = []
+    for axis in (0, 1):
+        tot = np.zeros(10)
+        for s in solids:
+            exp = TopExp_Explorer(s, TopAbs_FACE)
+            while exp.More():
+                tot += _face_flux(TopoDS.Face_s(exp.Current()), shift, axis)
+                exp.Next()
+        res.append(tot)
+    scale = np.abs(res[0]).max()
+    if np.abs(res[0] - res[1]).max() > 1e-11 * scale:
+        raise RuntimeError(f"{name}: flux along x and along y disagree: {res[0] - res[1]}")
+    m = res[0]
+    V = m[0]
+    c = m[1:4] / V
+    m2 = np.array([[m[4], m[7], m[9]], [m[7], m[5], m[8]], [m[9], m[8], m[6]]])
+    cov = m2 - V * np.outer(c, c)
+    inertia = np.trace(cov) * np.eye(3) - cov
+    return {"volume": float(V), "centre_of_mass": (c + shift).tolist(),
+            "inertia_com": inertia.tolist(),
+            "method": "divergence theorem on OCCT's exact B-spline faces (flux along x, "
+                      "Gauss per knot span; the flux along y agrees to "
+                      f"{np.abs(res[0] - res[1]).max() / scale:.1e}), solids moved to their "
+                      "bbox centre: " + DIVERGENCE[name], "eps": None}
+
+
 def occt_props(solids, name=None) -> dict:
     """OCCT mass properties of one or several solids (summed in one framework).
 
@@ -469,8 +569,9 @@ def main() -> None:
     for name, write, analytic, unit, desc in models():
         path = write()
         solids = read_solids(path)
-        per = [occt_props([s], name) for s in solids]
-        tot = occt_props(solids, name)
+        props = divergence_props if name in DIVERGENCE else occt_props
+        per = [props([s], name) for s in solids]
+        tot = props(solids, name)
         tot["method"] += ", all solids in one framework"
         entry = {
             "file": path.name, "file_unit": unit, "description": desc,

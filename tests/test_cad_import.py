@@ -451,7 +451,8 @@ def test_reference_values_are_consistent():
         assert (MODELS / e["file"]).stat().st_size < 100_000
         for entry in e["solids"] + [e["total"]]:
             o = entry["occt"]
-            assert "VolumeProperties_s" in o["method"] and o["volume"] > 0
+            assert ("VolumeProperties_s" in o["method"]
+                    or o["method"].startswith("divergence theorem")) and o["volume"] > 0
             if "analytic" in entry:
                 a = entry["analytic"]
                 assert o["volume"] == pytest.approx(a["volume"], rel=1e-8), name

@@ -23,7 +23,7 @@ from solidray import cli, tolerances
 from solidray.cad_import import load_step
 from solidray.massprops import DIRECTION, integrate_rays, mass_properties, ray_frame
 
-from solids import bulged_cube, bulged_cube_volume, torus
+from solids import bulged_cube, bulged_cube_volume, flip, torus
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "models"
@@ -294,6 +294,55 @@ def occt_ref(name, solid=None):
     return r["volume"], np.array(r["centre_of_mass"]), np.array(r["inertia_com"])
 
 
+
+def x_flux_moments(P, n=10):
+    """(V, (3,), (3, 3)) of a closed outward patch set from fields along x only:
+    ``int x^a y^b z^c dV`` is the flux of ``(x^(a+1) y^b z^c / (a + 1), 0, 0)``.  Patches
+    with ``n_x = 0`` (planes of constant x-free normal, even untrimmed ones larger than
+    their face) contribute exactly 0.  Degree <= 14 per variable: n = 10 is exact."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    x = 0.5 * (x + 1)
+    w = 0.5 * w
+    k = np.arange(4)
+    B = np.array([1, 3, 3, 1.0]) * x[:, None] ** k * (1 - x[:, None]) ** (3 - k)
+    b2 = np.stack([(1 - x) ** 2, 2 * x * (1 - x), x ** 2], axis=1)
+    dB = np.stack([-3 * b2[:, 0], 3 * (b2[:, 0] - b2[:, 1]), 3 * (b2[:, 1] - b2[:, 2]),
+                   3 * b2[:, 2]], axis=1)
+    S = np.einsum("ai,bj,pijc->pabc", B, B, P)
+    Su = np.einsum("ai,bj,pijc->pabc", dB, B, P)
+    Sv = np.einsum("ai,bj,pijc->pabc", B, dB, P)
+    nx = np.cross(Su, Sv)[..., 0] * np.einsum("a,b->ab", w, w)[None]
+    X, Y, Z = S[..., 0], S[..., 1], S[..., 2]
+
+    def flux(f):
+        return float((f * nx).sum())
+
+    V = flux(X)
+    m1 = np.array([flux(X * X / 2), flux(X * Y), flux(X * Z)])
+    m2 = np.array([[flux(X ** 3 / 3), flux(X * X * Y / 2), flux(X * X * Z / 2)],
+                   [0.0, flux(X * Y * Y), flux(X * Y * Z)],
+                   [0.0, 0.0, flux(X * Z * Z)]])
+    m2 = np.triu(m2) + np.triu(m2, 1).T
+    return V, m1, m2
+
+
+def test_loft_reference_is_the_x_flux_of_its_patches():
+    """The loft's reference (models/make_models.py DIVERGENCE: the divergence theorem on
+    OCCT's exact faces, where OCCT's own volume integrators are off by 3e-5 of the inertia)
+    against the same fluxes on the imported bicubic patches, written here: its caps are
+    planes z = const, which carry no x-flux, so the side patches alone give every moment."""
+    model = load_step(MODELS / "loft.step")
+    P = model.patches.control_points.copy()
+    for f in model.faces:
+        if f.reversed:
+            P[f.patch_slice] = flip(P[f.patch_slice])
+    V, c, I = central(*x_flux_moments(P))
+    V0, c0, I0 = occt_ref("loft")
+    lmax = np.linalg.eigvalsh(I0).max()
+    assert abs(V - V0) <= 1e-12 * V0
+    assert np.linalg.norm(c - c0) <= 1e-12 * model.length_scale
+    assert np.linalg.norm(I - I0) <= 1e-10 * lmax
+
 # Coarse tolerance, cheap models: the estimate must bound the actual error, and the error
 # must meet the tolerance in the same relative forms the default-tolerance test uses.
 COARSE = ["sphere", "cylinder", "box_with_holes", "assembly_two", "far_from_origin"]
@@ -319,19 +368,14 @@ def test_model_coarse_against_occt(name):
 # Default tolerance 1e-6, default ray budget (300k rays per solid).  Measured with
 # `python bench/massprops.py --tolerances 1e-4,1e-6` (2-core machine): 3-7 s per model;
 # no model's estimate reaches 1e-6 within the budget except cone, but the actual errors
-# meet the targets on 14 of the 16 models (vase against its corrected reference: see
-# models/make_models.py PLAIN_GAUSS), and every estimate bounds its error.  Those run
+# meet the targets on 15 of the 16 models (vase and loft against their corrected references:
+# see models/make_models.py PLAIN_GAUSS and DIVERGENCE), and every estimate bounds its error.  Those run
 # here; those that do not meet them are strict xfails, with the measured figures.
 DEFAULT_FAST = ["assembly_two", "box_with_holes", "bspline_block", "cone", "cylinder",
-                "far_from_origin", "filleted_bracket", "huge_sphere", "nurbs_sphere",
+                "far_from_origin", "filleted_bracket", "huge_sphere", "loft", "nurbs_sphere",
                 "shelled_box", "sphere", "tiny_part", "torus", "vase"]
 DEFAULT_SLOW = {}
 _MEASURED = {
-    "loft": "inertia error 3.5e-5 (> 1e-5) against reference.json whatever the rays; the "
-            "reference is what is off: trimesh on OCCT's tessellations at 1e-3, 3e-4, 1e-4 mm "
-            "converges to solidray's values (Ixx 4863930, 4863975, 4863994; solidray 4863997; "
-            "reference 4864114; Izz 2607987, 2608037, 2608056; solidray 2608062, reference "
-            "2608192), and OCCT's plain Gauss variant is further off (volume 3.7e-4)",
     "plate_many_holes": "volume error 2.3e-6 at 304k rays, estimate 8.2e-5 (not converged)",
 }
 
