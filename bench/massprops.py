@@ -10,7 +10,9 @@ own estimates: volume / V, centre of mass / bbox diagonal, inertia (Frobenius) /
 principal moment.  ``ok`` says whether the errors meet the targets of issue 5 (1e-6, 1e-6,
 1e-5) and ``bound`` whether every estimate is at least the actual error; ``est/err`` is
 the smallest ratio of estimate to actual error (how pessimistic the estimate is).  The
-target of 2 s per part is checked in the last column.  ``--tolerances`` runs each model
+target of 2 s per part (after import) is checked in the '<=2s' column; each model is
+imported at the fit tolerance each tolerance asks for (``tolerances.fit_tolerance_rel``),
+as the CLI does, and 'import' gives that import's seconds.  ``--tolerances`` runs each model
 at several tolerances (error against rays and seconds).
 
 ``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
@@ -38,6 +40,7 @@ from solidray.kernel import KernelConfig  # noqa: E402
 from solidray import massprops as _mp  # noqa: E402
 from solidray.allhits import build_bvh  # noqa: E402
 from solidray.massprops import mass_properties  # noqa: E402
+from solidray.tolerances import fit_tolerance_rel  # noqa: E402
 
 REF = json.loads((ROOT / "models" / "reference.json").read_text())
 
@@ -123,12 +126,16 @@ def main(argv=None) -> None:
     head = (f"{'model':18s} {'tol':>6s} {'P':>5s} {'s':>7s} {'rays':>8s} {'cells':>6s} "
             f"{'lvl':>3s} {'inc/rep':>7s} {'vol err':>8s} {'(est)':>8s} {'com err':>8s} "
             f"{'(est)':>8s} {'I err':>8s} {'(est)':>8s} {'est/err':>7s} {'ok':>3s} "
-            f"{'bound':>5s} {'<=2s':>4s}")
+            f"{'bound':>5s} {'<=2s':>4s} {'import':>6s}")
     print(head)
     print("-" * len(head))
     for name in names:
-        model = load_step(ROOT / "models" / REF["models"][name]["file"])
         for tol in tols:
+            # imported at the fit tolerance this tolerance asks for, as the CLI does
+            t0 = time.perf_counter()
+            model = load_step(ROOT / "models" / REF["models"][name]["file"],
+                              relative_tolerance=fit_tolerance_rel(tol))
+            t_imp = time.perf_counter() - t0
             t0 = time.perf_counter()
             mp = mass_properties(model, tol, threads=args.threads, max_rays=args.max_rays)
             sec = time.perf_counter() - t0
@@ -142,7 +149,8 @@ def main(argv=None) -> None:
                   f"{p.max_level:3d} {p.inconsistent_rays:3d}/{p.repaired_rays:<3d} "
                   f"{act[0]:8.1e} {est[0]:8.1e} {act[1]:8.1e} {est[1]:8.1e} {act[2]:8.1e} "
                   f"{est[2]:8.1e} {ratio:7.3g} {'yes' if ok else 'no':>3s} "
-                  f"{'yes' if bound else 'NO':>5s} {'yes' if sec <= 2 else 'no':>4s}{conv}",
+                  f"{'yes' if bound else 'NO':>5s} {'yes' if sec <= 2 else 'no':>4s} "
+                  f"{t_imp:6.2f}{conv}",
                   flush=True)
 
 

@@ -49,6 +49,21 @@ def _peer(model, index, deflection, ref, diag, angular=0.1):
             "estimate_volume": float("nan"), "rays": 0}
 
 
+def _fitted(model, tol, cache):
+    """``model`` imported again at the fit tolerance that ``tol`` asks for
+    (:func:`solidray.tolerances.fit_tolerance_rel`), as ``solidray massprops`` imports it;
+    the model itself if it has no file or already has that fit."""
+    from . import tolerances
+    from .cad_import import load_step
+    rel = tolerances.fit_tolerance_rel(tol)
+    path = getattr(model, "path", None)
+    if path is None or math.isclose(model.tolerance, rel * model.length_scale, rel_tol=1e-9):
+        return model
+    if rel not in cache:
+        cache[rel] = load_step(path, relative_tolerance=rel)
+    return cache[rel]
+
+
 def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6),
                      chips=((12, 9), (16, 13), (24, 12), (24, 16), (24, 21)), chip_tolerance=1e-2,
                      deflections_rel=(1e-2, 1e-3, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7),
@@ -58,7 +73,8 @@ def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5
 
     Each sequence stops after the first run that takes longer than ``max_seconds``.  A
     warm-up run at the coarsest tolerance comes first, untimed, so that numba's compilation
-    is not counted.
+    is not counted.  Each solidray tolerance runs on the model imported at the fit
+    tolerance it asks for, as ``solidray massprops`` does (the import is not timed).
     """
     from .kernel import KernelConfig
     refs, _ = occt_reference(model, None, 1.0, [solid])
@@ -74,9 +90,10 @@ def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5
     # the method's run time, not about the first call's compilation
     say("warm-up")
     mass_properties(model, max(tolerances), solid=solid)
+    fitted = {}
     for tol in tolerances:
         say(f"solidray tolerance {tol:g}")
-        mp = mass_properties(model, tol, solid=solid)
+        mp = mass_properties(_fitted(model, tol, fitted), tol, solid=solid)
         e = relative_errors(mp.total, ref, diag)
         rows.append({"method": "solidray", "setting": f"tolerance {tol:g}", "seconds": mp.seconds,
                      **{k: e[k] for k in ("volume", "center_of_mass", "inertia")},

@@ -1741,16 +1741,21 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 # Sources
 
 
-def _prepare(source, solid=None):
-    """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import s)."""
+def _prepare(source, solid=None, tolerance=None):
+    """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import s).
+
+    A path is imported with the fit tolerance that ``tolerance`` asks for
+    (:func:`solidray.tolerances.fit_tolerance_rel`)."""
     from_path = isinstance(source, (str, os.PathLike))
     warnings = []
     file = None
     import_s = 0.0
     if from_path:
         from .cad_import import load_step
+        rel = (tolerances.FIT_TOLERANCE_REL if tolerance is None
+               else tolerances.fit_tolerance_rel(tolerance))
         t0 = time.perf_counter()
-        source = load_step(source)
+        source = load_step(source, relative_tolerance=rel)
         import_s = time.perf_counter() - t0
     if hasattr(source, "patches") and hasattr(source, "solids") and hasattr(source, "solid_model"):
         model = source
@@ -1818,9 +1823,11 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     Parameters
     ----------
     source : str, os.PathLike, Model, PatchSet or (P, 4, 4, 3) float
-        A STEP path (imported with :func:`solidray.cad_import.load_step`); a model from
-        it; a PatchSet; or the control points of one closed, outward-oriented, untrimmed
-        patch solid.
+        A STEP path (imported with :func:`solidray.cad_import.load_step` at the fit
+        tolerance that ``tolerance`` asks for, :func:`solidray.tolerances.fit_tolerance_rel`:
+        1e-8 of the diagonal at 1e-6); a model from it (its fit is what it was imported
+        with); a PatchSet; or the control points of one closed, outward-oriented,
+        untrimmed patch solid.
     tolerance : float
         Relative target of the error estimate (module docstring): volume within
         ``tolerance * V``, centre of mass within ``tolerance * diag``, inertia within
@@ -1850,7 +1857,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     tolerance = _check_positive("tolerance", tolerance)
     density = _check_positive("density", density)
     t_start = time.perf_counter()
-    parts, unit, file, warnings, import_s = _prepare(source, solid)
+    parts, unit, file, warnings, import_s = _prepare(source, solid, tolerance)
     t_start = time.perf_counter()
     cfg = kernel_config(tolerance, refine=refine) if config is None else config
     # The chip's shallow default leaves the odd grazing ray inconsistent; those are cast
@@ -1882,14 +1889,17 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
                             converged=q.converged, cells=q.cells, max_level=q.max_level)
         ee = res.error_estimate
+        imax = max(float(np.max(np.abs(res.principal_moments))), np.finfo(float).tiny)
         over = [k for k, ref in (("volume", abs(res.volume)), ("center_of_mass", frame.diag),
-                                 ("inertia", float(np.max(np.abs(res.principal_moments)))))
+                                 ("inertia", imax))
                 if not (volume_only and k != "volume") and ee[k] > tolerance * ref]
         if q.converged and over:
             warnings.append(f"{name}: the error estimate of {', '.join(over)} exceeds the "
                             f"tolerance (the fit term alone is "
                             f"{ee['terms']['fit']['volume'] / abs(res.volume):.2g} of the "
-                            f"volume: import with a finer fit tolerance)")
+                            f"volume and {ee['terms']['fit']['inertia'] / imax:.2g} of the "
+                            f"largest moment: import with relative_tolerance="
+                            f"{tolerances.fit_tolerance_rel(tolerance):g})")
         results.append(res)
         all_m.append((q.moments, errors, frame))
     total = _total(results, all_m, density, refine)
@@ -2074,7 +2084,7 @@ def run(args) -> int:
     tol = _check_positive("tolerance", args.tolerance)
     rho = _check_positive("density", args.density)
     t0 = time.perf_counter()
-    model = load_step(args.file)
+    model = load_step(args.file, relative_tolerance=tolerances.fit_tolerance_rel(tol))
     t_import = time.perf_counter() - t0
     bar = _Progress()
     try:

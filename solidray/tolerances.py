@@ -46,6 +46,34 @@ def length_scale(points) -> float:
 #: 1e-7 keeps the fit below the default 1e-6 mass-property tolerance with margin.
 FIT_TOLERANCE_REL = 1e-7
 
+#: When mass properties import the STEP file themselves (``mass_properties(path)``, the
+#: ``solidray massprops`` and ``convergence`` commands), the relative fit tolerance follows
+#: the requested mass-property tolerance instead: this many times it (see
+#: :func:`fit_tolerance_rel`).  The fit term is about area x fit error, times r^2 for the
+#: inertia (the surface lies at the solid's largest radii): relative to the volume that is
+#: the relative fit tolerance times diag x A / V (10-60 for compact to thin parts), and a
+#: few times more for the inertia.  Measured at tolerance 1e-6 on models/ (fit 1e-8,
+#: session 8): the fit term is 0.005-0.14 of the tolerance for the volume and 0.04-0.5 of
+#: it for the inertia (cone 0.51); with the fixed 1e-7 the inertia's was 0.1-1.4 of it
+#: (cone 2.9), which left the quadrature only MASSPROPS_QUADRATURE_FLOOR and could not
+#: meet the tolerance at all.
+FIT_PER_MASS_TOLERANCE = 1e-2
+
+#: Bounds of that relative fit tolerance: below 1e-10 the twist's finite differences
+#: (TWIST_FD_STEP_REL: error ~eps^(2/3) ~ 4e-11 of the surface's size) dominate the
+#: measured fit error, so finer fits may not converge; above 1e-4 of the diagonal a fit
+#: is visibly off the surface.
+FIT_TOLERANCE_MIN_REL = 1e-10
+FIT_TOLERANCE_MAX_REL = 1e-4
+
+
+def fit_tolerance_rel(mass_tolerance: float) -> float:
+    """Relative fit tolerance (of the model's diagonal) for a mass-property tolerance:
+    ``FIT_PER_MASS_TOLERANCE * mass_tolerance`` within ``[FIT_TOLERANCE_MIN_REL,
+    FIT_TOLERANCE_MAX_REL]`` (1e-8 at the default 1e-6)."""
+    return float(min(FIT_TOLERANCE_MAX_REL,
+                     max(FIT_TOLERANCE_MIN_REL, FIT_PER_MASS_TOLERANCE * float(mass_tolerance))))
+
 
 # --- CAD import (solidray.cad_import) ----------------------------------------------------
 # The fit tolerance above is absolute once multiplied by the length scale; the constants

@@ -267,6 +267,25 @@ def test_deterministic_across_threads_on_a_step_part():
         assert np.array_equal(r.center_of_mass, runs[0].center_of_mass)
 
 
+def test_fit_tolerance_follows_the_mass_tolerance():
+    """A path is imported at the fit tolerance the mass tolerance asks for: at 1e-6 the
+    cylinder's fit term is a small share of the inertia budget (at the fixed 1e-7 fit it
+    was 0.99 of it, leaving the quadrature only its floor share)."""
+    assert tolerances.fit_tolerance_rel(1e-6) == pytest.approx(1e-8)
+    assert tolerances.fit_tolerance_rel(1e-20) == tolerances.FIT_TOLERANCE_MIN_REL
+    assert tolerances.fit_tolerance_rel(1.0) == tolerances.FIT_TOLERANCE_MAX_REL
+    path = MODELS / "cylinder.step"
+    coarse = load_step(path)
+    mp = mass_properties(path, 1e-6, max_rays=20_000)
+    fit = mp.total.error_estimate["terms"]["fit"]
+    imax = float(np.max(mp.total.principal_moments))
+    assert mp.total.patches > len(coarse.patches)
+    assert fit["inertia"] <= 0.25 * 1e-6 * imax
+    assert fit["volume"] <= 0.05 * 1e-6 * mp.total.volume
+    old = mass_properties(coarse, 1e-6, max_rays=20_000).total.error_estimate["terms"]["fit"]
+    assert old["inertia"] > 0.5 * 1e-6 * imax
+
+
 def test_volume_only_is_cheaper(cube_run):
     P, _ = cube_run
     full = mass_properties(P, 1e-3)
@@ -397,7 +416,9 @@ def _default_params():
 
 @pytest.mark.parametrize("name", _default_params())
 def test_model_default_tolerance_against_occt(name):
-    model = load_step(MODELS / REF["models"][name]["file"])
+    # imported as mass_properties(path) and the CLI import it (fit 1e-8 at 1e-6)
+    model = load_step(MODELS / REF["models"][name]["file"],
+                      relative_tolerance=tolerances.fit_tolerance_rel(1e-6))
     mp = mass_properties(model)
     V, c, I = occt_ref(name)
     err, est, rel = check_against(mp.total, V, c, I, model.length_scale)
