@@ -59,18 +59,22 @@ FIT_TOLERANCE_REL = 1e-7
 #: meet the tolerance at all.
 FIT_PER_MASS_TOLERANCE = 1e-2
 
-#: Bounds of that relative fit tolerance: below 1e-10 the twist's finite differences
+#: Bounds of that relative fit tolerance.  Below 1e-10 the twist's finite differences
 #: (TWIST_FD_STEP_REL: error ~eps^(2/3) ~ 4e-11 of the surface's size) dominate the
-#: measured fit error, so finer fits may not converge; above 1e-4 of the diagonal a fit
-#: is visibly off the surface.
+#: measured fit error, so finer fits may not converge.  Above, it is never looser than
+#: the default FIT_TOLERANCE_REL: a looser fit saves little (importing models/ at 1e-7
+#: takes 0.03-0.6 s) while at coarse tolerances the quadrature's forced structure
+#: refinement already casts ~20k rays and reaches errors far below the tolerance, which
+#: a loose fit would throw away (measured with ``solidray convergence``: the cylinder at
+#: tolerance 1e-2 had a volume error of 2.7e-4 with a 1e-4 fit, 4e-5 with 1e-7).
 FIT_TOLERANCE_MIN_REL = 1e-10
-FIT_TOLERANCE_MAX_REL = 1e-4
+FIT_TOLERANCE_MAX_REL = FIT_TOLERANCE_REL
 
 
 def fit_tolerance_rel(mass_tolerance: float) -> float:
     """Relative fit tolerance (of the model's diagonal) for a mass-property tolerance:
     ``FIT_PER_MASS_TOLERANCE * mass_tolerance`` within ``[FIT_TOLERANCE_MIN_REL,
-    FIT_TOLERANCE_MAX_REL]`` (1e-8 at the default 1e-6)."""
+    FIT_TOLERANCE_MAX_REL]`` (1e-8 at the default 1e-6, the default 1e-7 from 1e-5 up)."""
     return float(min(FIT_TOLERANCE_MAX_REL,
                      max(FIT_TOLERANCE_MIN_REL, FIT_PER_MASS_TOLERANCE * float(mass_tolerance))))
 
