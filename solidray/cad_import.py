@@ -1360,9 +1360,18 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
     freeform, the plain Gauss one where all faces are planes, quadrics or tori (exact for
     them), as ``models/make_models.py`` computes ``reference.json``.
 
+    OCCT's integrators are not always right on freeform faces: on models/ the adaptive
+    variant breaks the rotational symmetry of surfaces of revolution (the vase: Ixx - Iyy =
+    2.7e-4 Ixx) and is off by 3.4e-5 of the inertia on the loft's B-spline, where the plain
+    variant is off by 3.7e-4 in the volume.  So for a freeform solid the plain variant
+    runs too, and ``spread`` says how far the two differ (volume / V, centre / box
+    diagonal, inertia Frobenius / largest principal moment): the reference is not known
+    better than that.
+
     Returns
     -------
-    dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds.
+    dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds, spread (dict of
+    the three relative differences; zeros where every face is analytic).
     """
     from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
     from OCP.BRepGProp import BRepGProp
@@ -1377,18 +1386,29 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
     shift = gp_Trsf()
     shift.SetTranslation(gp_Vec(-c[0], -c[1], -c[2]))
     moved = BRepBuilderAPI_Transform(solid, shift, True).Shape()
-    props = GProp_GProps()
+    def values(props):
+        m = props.MatrixOfInertia()
+        return (props.Mass(), np.array(props.CentreOfMass().Coord()) + c,
+                np.array([[m.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)]))
+
+    plain = GProp_GProps()
+    BRepGProp.VolumeProperties_s(moved, plain, True)
+    V, com, inertia = values(plain)
+    spread = {"volume": 0.0, "center_of_mass": 0.0, "inertia": 0.0}
+    method = "BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss)"
     if _freeform(solid):
+        props = GProp_GProps()
         BRepGProp.VolumeProperties_s(moved, props, eps, True)
-        method = f"BRepGProp.VolumeProperties_s(Eps={eps:g}, OnlyClosed=True)"
-    else:
-        BRepGProp.VolumeProperties_s(moved, props, True)
-        method = "BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss)"
-    m = props.MatrixOfInertia()
-    return {"volume": props.Mass(),
-            "center_of_mass": np.array(props.CentreOfMass().Coord()) + c,
-            "inertia": np.array([[m.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)]),
-            "method": method, "seconds": time.perf_counter() - t0}
+        method = (f"BRepGProp.VolumeProperties_s(Eps={eps:g}, OnlyClosed=True); spread "
+                  "against the plain Gauss variant")
+        Vp, cp, Ip = V, com, inertia
+        V, com, inertia = values(props)
+        lmax = max(float(np.max(np.abs(np.linalg.eigvalsh(inertia)))), np.finfo(float).tiny)
+        spread = {"volume": abs(V - Vp) / abs(V),
+                  "center_of_mass": float(np.linalg.norm(com - cp)) / model.length_scale,
+                  "inertia": float(np.linalg.norm(inertia - Ip)) / lmax}
+    return {"volume": V, "center_of_mass": com, "inertia": inertia, "method": method,
+            "seconds": time.perf_counter() - t0, "spread": spread}
 
 
 def occt_tessellation(model: "Model", index: int, tolerance: float, angular: float = 0.5):

@@ -2050,13 +2050,16 @@ def occt_reference(model, names, density=1.0, selected=None):
     for o in out:
         r = o["center_of_mass"] - com
         I += o["inertia"] + o["volume"] * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
-    total = {"volume": V, "center_of_mass": com, "inertia": I}
+    # the total's spread: the largest of its solids' (each relative to its own solid)
+    total = {"volume": V, "center_of_mass": com, "inertia": I,
+             "spread": {k: max(o["spread"][k] for o in out) for k in out[0]["spread"]}}
     res = []
     for o in out + [total]:
         res.append({"volume": o["volume"], "mass": density * o["volume"],
                     "center_of_mass": np.asarray(o["center_of_mass"]),
                     "inertia": density * np.asarray(o["inertia"]),
-                    "principal_moments": np.linalg.eigvalsh(density * np.asarray(o["inertia"]))})
+                    "principal_moments": np.linalg.eigvalsh(density * np.asarray(o["inertia"])),
+                    "spread": dict(o["spread"])})
     return res, time.perf_counter() - t0
 
 
@@ -2075,7 +2078,8 @@ def _ref_dict(r):
     return {"volume": r["volume"], "mass": r["mass"],
             "center_of_mass": [float(x) for x in r["center_of_mass"]],
             "inertia": [[float(x) for x in row] for row in r["inertia"]],
-            "principal_moments": [float(x) for x in r["principal_moments"]]}
+            "principal_moments": [float(x) for x in r["principal_moments"]],
+            "spread": {k: float(v) for k, v in r["spread"].items()}}
 
 
 def run(args) -> int:
@@ -2161,6 +2165,12 @@ def _table(mp: MassProperties, model, ref, diag, t_import, ref_s) -> str:
             lines.append(f"  relative error    volume {re['volume']:.2e}, centre {re['center_of_mass']:.2e} "
                          f"(of diag), inertia {re['inertia']:.2e}, principal {re['principal_moments']:.2e} "
                          f"(of largest moment)")
+            sp = r["spread"]
+            if any(sp[k] > 0.0 for k in sp):
+                lines.append(f"  OCCT's own spread volume {sp['volume']:.2e}, centre "
+                             f"{sp['center_of_mass']:.2e}, inertia {sp['inertia']:.2e} "
+                             f"(its adaptive and plain integrators differ by this much on "
+                             f"freeform faces: the reference is not known better)")
     lines.append("")
     lines.append("(* = reported for information, not counted: Newton replaces the chip's t)")
     tail = f"time: import {t_import:.2f} s, solidray {mp.seconds:.2f} s"

@@ -446,6 +446,19 @@ def test_solid_model_and_pickle(models):
                           m.face_contains(m.patches.face[:5], *uv))
 
 
+def test_occt_reference_reports_its_own_spread():
+    """For a freeform solid OCCT's two integrators run and their difference is reported:
+    on the vase (a surface of revolution about z) the adaptive one breaks the symmetry
+    (Ixx - Iyy = 2.7e-4 Ixx) that the plain one keeps; an analytic solid has none."""
+    from solidray.cad_import import occt_mass_properties
+    o = occt_mass_properties(load_step(MODELS / "vase.step"), 0)
+    assert o["spread"]["inertia"] > 1e-5 and o["spread"]["volume"] < 1e-9
+    I = o["inertia"]
+    assert abs(I[0, 0] - I[1, 1]) > 1e-5 * I[0, 0]   # the adaptive value, as returned
+    c = occt_mass_properties(load_step(MODELS / "cylinder.step"), 0)
+    assert c["spread"] == {"volume": 0.0, "center_of_mass": 0.0, "inertia": 0.0}
+
+
 def test_reference_values_are_consistent():
     for name, e in REF["models"].items():
         assert (MODELS / e["file"]).stat().st_size < 100_000

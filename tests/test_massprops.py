@@ -453,6 +453,7 @@ def test_cli_json_round_trip(commands, capsys):
                           "principal_moments", "error_estimate", "rays", "inconsistent_rays",
                           "reference", "relative_error"}
         assert set(s["error_estimate"]) >= {"volume", "center_of_mass", "inertia"}
+        assert set(s["reference"]["spread"]) == {"volume", "center_of_mass", "inertia"}
         assert abs(s["mass"] - 2 * s["volume"]) <= 1e-12 * s["mass"]
         assert np.array(s["inertia"]).shape == (3, 3)
         assert s["relative_error"]["volume"] <= 3e-2
