@@ -91,6 +91,19 @@ MAX_TRIM_SEGMENTS = 1 << 20
 #: about this many segments per bin, at most MAX_TRIM_BINS bins per face.
 TRIM_SEGMENTS_PER_BIN = 2
 MAX_TRIM_BINS = 1 << 15
+#: Work shape, not a tolerance: a face's patches are split (exactly, by de Casteljau) along
+#: a direction whose control curves bow away from their chords by more than this fraction
+#: of the patch's shorter side, into ``ceil(sqrt(sag / (fraction x side)))`` pieces (the
+#: sag falls as 1/k^2), so that the chip's boxes and the culling's hulls hug the surface.
+#: A long, bowed patch (a revolved profile fitted as 4-degree strips along it) has boxes
+#: and projected hulls much wider than the surface: measured on the mass-property rays of
+#: models/vase.step and a revolved spline (``/work/exp8/aspect2.py``), splitting at 0.25
+#: cut subdivisions per ray 64.6 -> 32.3 and 73.5 -> 31.1 and the chip's time 2.0x and 2.4x
+#: (3.6x and 4x the patches); the cylinder and torus have no such patches (sag/side
+#: <= 0.04) and are left as they are.
+FLATTEN_SAG_FRACTION = 0.25
+#: Most pieces one patch row or column is split into by the above.
+MAX_FLATTEN_SPLITS = 64
 #: Per-patch sample grid (s and t) of the fit's own error measurement; the corners are
 #: interpolated exactly, the 1/2 points sit on the peak of the Hermite error.
 FIT_SAMPLES = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
@@ -414,6 +427,97 @@ def snap_patch_grid(cp, snap):
         if np.max(np.abs(pts - pts[0])) <= snap:
             edge[...] = pts[0]
     return cp
+
+
+def _curve_sag(cp, axis):
+    """(nu, nv) float: per patch of a grid ``cp (nu, nv, 4, 4, 3)``, the largest distance
+    of an inner control point of a control curve along ``axis`` (2: s, 3: t) from the
+    line through the curve's end points (from the first end point if they coincide)."""
+    c = np.moveaxis(cp, axis, 2)                    # (nu, nv, 4 along the curve, 4, 3)
+    a, b = c[:, :, 0], c[:, :, 3]
+    ch = b - a
+    ln = np.linalg.norm(ch, axis=-1, keepdims=True)
+    u = np.divide(ch, ln, out=np.zeros_like(ch), where=ln > 0.0)
+    worst = np.zeros(cp.shape[:2])
+    for k in (1, 2):
+        r = c[:, :, k] - a
+        off = r - (r * u).sum(axis=-1, keepdims=True) * u
+        worst = np.maximum(worst, np.linalg.norm(off, axis=-1).max(axis=2))
+    return worst
+
+
+def _split_pieces(c, k):
+    """The k pieces of Bezier nets ``c (4, ...)`` (the curve index first) at s = m / k,
+    by blossoming: piece [a, b] has control points ``B(a^(3 - j) b^j)``.  A piece's end
+    (b, b, b) and the next one's start are the same operations on the same float, so
+    they are bitwise equal; at s = 0 and 1 the net's own end points come out exactly."""
+    ts = np.linspace(0.0, 1.0, k + 1)
+    out = []
+    for a, b in zip(ts[:-1], ts[1:]):
+        q = np.empty_like(c)
+        for j in range(4):
+            pts = c
+            for t in [a] * (3 - j) + [b] * j:
+                pts = (1.0 - t) * pts[:-1] + t * pts[1:]
+            q[j] = pts[0]
+        out.append(q)
+    return out
+
+
+def flatten_grid(cp, ug, vg, rounds=4):
+    """Split a face's patch grid where its patches bow (:data:`FLATTEN_SAG_FRACTION`).
+
+    Whole columns (u-cells) and rows (v-cells) are split, each into the most pieces any
+    of its patches asks for, so the grid stays a tensor grid whose patches meet edge to
+    edge, bitwise; the outer edges are kept bit for bit.  Splitting one way shortens the
+    sides the other way's sag is measured against, so this repeats (at most ``rounds``
+    times) until no patch bows.  Returns ``(cp, ug, vg)``, unchanged where nothing bows;
+    a split that would pass :data:`MAX_PATCHES_PER_FACE` is not made.
+
+    Parameters
+    ----------
+    cp : (nu, nv, 4, 4, 3) float
+    ug, vg : (nu + 1,), (nv + 1,) float
+        The grid's nodes in the face's (u, v).
+    """
+    for _ in range(rounds):
+        side_s = np.linalg.norm(np.diff(cp, axis=2), axis=-1).sum(axis=2).max(axis=2)
+        side_t = np.linalg.norm(np.diff(cp, axis=3), axis=-1).sum(axis=3).max(axis=2)
+        lim = FLATTEN_SAG_FRACTION * np.minimum(side_s, side_t)
+        counts = []
+        for axis, cells in ((2, 1), (3, 0)):
+            sag = _curve_sag(cp, axis)
+            k = np.ones(cp.shape[:2])
+            bow = (lim > 0.0) & (sag > lim)
+            k[bow] = np.ceil(np.sqrt(sag[bow] / lim[bow]))
+            counts.append(np.minimum(k.max(axis=cells), MAX_FLATTEN_SPLITS).astype(np.int64))
+        ku, kv = counts
+        if ((ku == 1).all() and (kv == 1).all()) or \
+                int(ku.sum()) * int(kv.sum()) > MAX_PATCHES_PER_FACE:
+            break
+        cp, ug, vg = _split_grid(cp, ug, vg, ku, kv)
+    return cp, ug, vg
+
+
+def _split_grid(cp, ug, vg, ku, kv):
+    """Split column i of a patch grid into ku[i] pieces along s, row j into kv[j] along t."""
+    # Columns: split along s
+    cols, nodes_u = [], []
+    for i in range(cp.shape[0]):
+        pieces = _split_pieces(np.moveaxis(cp[i], 1, 0), int(ku[i]))   # (4 s, nv, 4 t, 3)
+        cols += [np.moveaxis(q, 0, 1) for q in pieces]
+        nodes_u.append(np.linspace(ug[i], ug[i + 1], int(ku[i]) + 1)[:-1])
+    cp = np.stack(cols)
+    ug = np.concatenate(nodes_u + [ug[-1:]])
+    # Rows: split along t
+    rows, nodes_v = [], []
+    for j in range(cp.shape[1]):
+        pieces = _split_pieces(np.moveaxis(cp[:, j], 2, 0), int(kv[j]))  # (4 t, nu, 4 s, 3)
+        rows += [np.moveaxis(q, 0, 2) for q in pieces]
+        nodes_v.append(np.linspace(vg[j], vg[j + 1], int(kv[j]) + 1)[:-1])
+    cp = np.ascontiguousarray(np.stack(rows, axis=1))
+    vg = np.concatenate(nodes_v + [vg[-1:]])
+    return cp, ug, vg
 
 
 def net_uv_scale(cp, param_map):
@@ -867,6 +971,9 @@ def face_patches(face, tol, snap=None):
         err = float(patch_errors(cp, ug, vg, ad).max())
     else:
         cp, ug, vg, err, converged = hermite_fit(ad, bounds, tol, snap)
+    # Split bowed patches (the same surface: the measured fit error stands)
+    cp, ug, vg = flatten_grid(cp, ug, vg)
+    snap_patch_grid(cp, snap)
     return dict(surface_type=typ, bounds=bounds, loops=loops, cp=cp, ug=ug, vg=vg,
                 fit_error=err, exact=exact, converged=converged, loop_gap=gap)
 

@@ -160,6 +160,51 @@ def test_non_exact_surfaces_are_fitted(models):
     assert not models["nurbs_sphere"].faces[0].exact
 
 
+def test_flatten_grid_splits_bowed_patches_exactly():
+    """A long patch bowed along its length (a parabolic arch) is split along it, and only
+    along it, into pieces that bow by at most FLATTEN_SAG_FRACTION of their shorter side;
+    the pieces are the same surface (an independent Bernstein evaluation), meet bit for bit,
+    keep the outer edges bit for bit, and a flat patch comes back unchanged."""
+    from reference import evaluate
+    from solidray.cad_import import FLATTEN_SAG_FRACTION, _curve_sag, flatten_grid
+    s = np.linspace(0.0, 1.0, 4)
+    P = np.zeros((4, 4, 3))
+    P[..., 0] = s[:, None]                      # 1 wide along s
+    P[..., 1] = 20.0 * s[None, :]               # 20 long along t
+    P[..., 2] = np.array([0.0, 6.0, 6.0, 0.0])[None, :]   # bowed along t
+    cp = P[None, None].copy()
+    ug, vg = np.array([0.0, 2.0]), np.array([-1.0, 3.0])
+    out, ug2, vg2 = flatten_grid(cp, ug, vg)
+    nu, nv = out.shape[:2]
+    assert nu == 1 and nv > 4
+    assert np.array_equal(ug2, ug) and vg2[0] == vg[0] and vg2[-1] == vg[-1]
+    side = np.minimum(np.linalg.norm(np.diff(out, axis=2), axis=-1).sum(axis=2).max(axis=2),
+                      np.linalg.norm(np.diff(out, axis=3), axis=-1).sum(axis=3).max(axis=2))
+    assert np.all(_curve_sag(out, 3) <= FLATTEN_SAG_FRACTION * side)
+    assert np.all(_curve_sag(out, 2) <= FLATTEN_SAG_FRACTION * side)
+    # the same surface: piece j covers t in [vg2[j], vg2[j+1]] of the face's v
+    rng = np.random.default_rng(3)
+    for j in range(nv):
+        a, b = rng.uniform(0.0, 1.0, size=(2, 5))
+        t = (vg2[j] + b * (vg2[j + 1] - vg2[j]) - vg[0]) / (vg[1] - vg[0])
+        assert np.allclose(evaluate(out[0, j], a, b)[0], evaluate(P, a, t)[0], rtol=0, atol=1e-12)
+    # seams bitwise, outer edges kept
+    assert np.array_equal(out[0, 1:, :, 0], out[0, :-1, :, 3])
+    assert np.array_equal(out[0, 0, :, 0], P[:, 0]) and np.array_equal(out[0, -1, :, 3], P[:, 3])
+    flat = P.copy()
+    flat[..., 2] = 0.0
+    same = flatten_grid(flat[None, None], ug, vg)
+    assert same[0].shape == (1, 1, 4, 4, 3) and np.array_equal(same[0][0, 0], flat)
+
+
+def test_bowed_faces_are_split_and_straight_ones_are_not(models):
+    """The vase's revolved profile (strips 1.4 x 21 mm bowing 3 mm along their length) is
+    split along the profile; the cylinder's straight strips are left as the fit made them."""
+    vase = {f.surface_type: f for f in models["vase"].faces}["revolution"]
+    cyl = {f.surface_type: f for f in models["cylinder"].faces}["cylinder"]
+    assert vase.grid[1] > 3 and cyl.grid[1] == 1
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_patch_grid_is_watertight(models, name):
     """Neighbouring patches share edges bit for bit; closed seams and poles close exactly."""
