@@ -34,14 +34,10 @@ REF = json.loads((MODELS / "reference.json").read_text())
 # Independent references
 
 
-def divergence_moments(P, n=10):
-    """Volume, first moments (3,) and second moments (3, 3) of a closed outward patch set,
-    by the divergence theorem with n x n Gauss-Legendre points per patch.
-
-    int x_i x_j dV = surface integral of (x_i^2 x_j / 2) n_i (i != j), int x_i^2 dV of
-    (x_i^3 / 3) n_i, int x_i dV of (x_i^2 / 2) n_i, V of x n_x.  The integrands have degree
-    <= 3 * 3 + 5 = 14 per variable on a bicubic patch: n = 10 (exact to degree 19) is exact.
-    """
+def gauss_grid(P, n):
+    """Points and derivatives of patches ``P (p, 4, 4, 3)`` on an n x n Gauss-Legendre
+    grid of [0, 1]^2 (Bernstein basis written here): S, Su, Sv (p, n, n, 3) and the
+    weights (1, n, n)."""
     x, w = np.polynomial.legendre.leggauss(n)
     x = 0.5 * (x + 1)
     w = 0.5 * w
@@ -53,8 +49,19 @@ def divergence_moments(P, n=10):
     S = np.einsum("ai,bj,pijc->pabc", B, B, P)
     Su = np.einsum("ai,bj,pijc->pabc", dB, B, P)
     Sv = np.einsum("ai,bj,pijc->pabc", B, dB, P)
+    return S, Su, Sv, np.einsum("a,b->ab", w, w)[None]
+
+
+def divergence_moments(P, n=10):
+    """Volume, first moments (3,) and second moments (3, 3) of a closed outward patch set,
+    by the divergence theorem with n x n Gauss-Legendre points per patch.
+
+    int x_i x_j dV = surface integral of (x_i^2 x_j / 2) n_i (i != j), int x_i^2 dV of
+    (x_i^3 / 3) n_i, int x_i dV of (x_i^2 / 2) n_i, V of x n_x.  The integrands have degree
+    <= 3 * 3 + 5 = 14 per variable on a bicubic patch: n = 10 (exact to degree 19) is exact.
+    """
+    S, Su, Sv, W = gauss_grid(P, n)
     N = np.cross(Su, Sv)
-    W = np.einsum("a,b->ab", w, w)[None]
 
     def integ(f):
         return float((f * W).sum())
@@ -319,18 +326,8 @@ def x_flux_moments(P, n=10):
     ``int x^a y^b z^c dV`` is the flux of ``(x^(a+1) y^b z^c / (a + 1), 0, 0)``.  Patches
     with ``n_x = 0`` (planes of constant x-free normal, even untrimmed ones larger than
     their face) contribute exactly 0.  Degree <= 14 per variable: n = 10 is exact."""
-    x, w = np.polynomial.legendre.leggauss(n)
-    x = 0.5 * (x + 1)
-    w = 0.5 * w
-    k = np.arange(4)
-    B = np.array([1, 3, 3, 1.0]) * x[:, None] ** k * (1 - x[:, None]) ** (3 - k)
-    b2 = np.stack([(1 - x) ** 2, 2 * x * (1 - x), x ** 2], axis=1)
-    dB = np.stack([-3 * b2[:, 0], 3 * (b2[:, 0] - b2[:, 1]), 3 * (b2[:, 1] - b2[:, 2]),
-                   3 * b2[:, 2]], axis=1)
-    S = np.einsum("ai,bj,pijc->pabc", B, B, P)
-    Su = np.einsum("ai,bj,pijc->pabc", dB, B, P)
-    Sv = np.einsum("ai,bj,pijc->pabc", B, dB, P)
-    nx = np.cross(Su, Sv)[..., 0] * np.einsum("a,b->ab", w, w)[None]
+    S, Su, Sv, W = gauss_grid(P, n)
+    nx = np.cross(Su, Sv)[..., 0] * W
     X, Y, Z = S[..., 0], S[..., 1], S[..., 2]
 
     def flux(f):
