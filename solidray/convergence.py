@@ -120,8 +120,13 @@ def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5
     return rows
 
 
-def write_outputs(rows, out_dir, title="") -> list:
-    """Write convergence.csv, convergence.md and convergence.png; return their paths."""
+def write_outputs(rows, out_dir, title="", spread=None) -> list:
+    """Write convergence.csv, convergence.md and convergence.png; return their paths.
+
+    ``spread`` (the reference's ``spread``, :func:`solidray.cad_import.occt_mass_properties`):
+    where OCCT's two integrators differ, the markdown says by how much and the plot draws
+    it as a dashed line: errors below it do not tell which program is off."""
+    spread = {k: v for k, v in (spread or {}).items() if v > 0.0}
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     p = os.path.join(out_dir, "convergence.csv")
@@ -141,6 +146,10 @@ def write_outputs(rows, out_dir, title="") -> list:
             fh.write(f"| {r['method']} | {r['setting']} | {r['seconds']:.3f} | {r['volume']:.2e} | "
                      f"{r['center_of_mass']:.2e} | {r['inertia']:.2e} | {r['estimate_volume']:.2e} | "
                      f"{r['rays']} |\n")
+        if spread:
+            fh.write("\nOCCT's own spread (its adaptive and plain integrators differ by): "
+                     + ", ".join(f"{k} {v:.2e}" for k, v in spread.items())
+                     + "; errors below it do not tell which program is off.\n")
     paths.append(p)
     import matplotlib
     matplotlib.use("Agg")
@@ -154,6 +163,8 @@ def write_outputs(rows, out_dir, title="") -> list:
             if rr:
                 ax.loglog([r["seconds"] for r in rr], [max(r[key], tiny) for r in rr], style,
                           label=method)
+        if key in spread:
+            ax.axhline(spread[key], color="grey", linestyle=":", label="OCCT's own spread")
         ax.set_xlabel("seconds (after import)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
@@ -201,7 +212,8 @@ def run(args) -> int:
     if tty:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     name = os.path.basename(args.file)
-    for p in write_outputs(rows, args.out, f"{name}, solid {model.solids[idx].name}"):
+    spread = occt_reference(model, None, 1.0, [idx])[0][0]["spread"]
+    for p in write_outputs(rows, args.out, f"{name}, solid {model.solids[idx].name}", spread):
         print(p)
     with open(os.path.join(args.out, "convergence.md")) as fh:
         print(fh.read())

@@ -579,3 +579,7 @@ def test_convergence_rows_and_outputs(tmp_path):
                                                          "convergence.png"]
     assert len((tmp_path / "convergence.csv").read_text().strip().splitlines()) == 1 + len(rows)
     assert (tmp_path / "convergence.png").stat().st_size > 1000
+    assert "spread" not in (tmp_path / "convergence.md").read_text()
+    write_outputs(rows, tmp_path / "s", "cylinder", {"volume": 0.0, "center_of_mass": 0.0,
+                                                     "inertia": 3e-5})
+    assert "OCCT's own spread" in (tmp_path / "s" / "convergence.md").read_text()
