@@ -18,7 +18,6 @@ import argparse
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -82,9 +81,8 @@ def main(argv=None) -> None:
         path = out / f"{name}.step"
         cq.exporters.export(wp_of(shape), str(path))
         model = load_step(path)
-        t0 = time.perf_counter()
         mp = mass_properties(path, tol)
-        sec = time.perf_counter() - t0
+        sec = mp.seconds   # after its own import
         p = mp.total
         ref = occt_reference(model, None)[0][-1]
         e = relative_errors(p, ref, model.length_scale)

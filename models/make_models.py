@@ -47,7 +47,7 @@ from OCP.GeomAbs import GeomAbs_Cone, GeomAbs_Cylinder, GeomAbs_Plane, GeomAbs_S
     GeomAbs_Torus
 from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
 from OCP.gp import gp_Pnt, gp_Trsf, gp_Vec
-from OCP.TopAbs import TopAbs_FACE, TopAbs_SOLID
+from OCP.TopAbs import TopAbs_FACE, TopAbs_SOLID, TopAbs_WIRE
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopoDS import TopoDS
 
@@ -179,8 +179,15 @@ def _face_flux(face, shift, axis):
         raise ValueError(f"face of type {type(surf).__name__}: not supported")
     u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
     b = surf.Bounds()
-    if max(abs(u0 - b[0]), abs(u1 - b[1]), abs(v0 - b[2]), abs(v1 - b[3])) > 1e-12:
-        raise ValueError("a trimmed B-spline face: not supported")
+    wires = TopExp_Explorer(face, TopAbs_WIRE)
+    n_wires = 0
+    while wires.More():
+        n_wires += 1
+        wires.Next()
+    if n_wires != 1 or max(abs(u0 - b[0]), abs(u1 - b[1]), abs(v0 - b[2]),
+                           abs(v1 - b[3])) > 1e-12:
+        raise ValueError("a trimmed B-spline face (a hole, or bounds inside the knots): "
+                         "not supported")
     sign = -1.0 if face.Orientation() == TopAbs_REVERSED else 1.0
     ku = [surf.UKnot(i) for i in range(1, surf.NbUKnots() + 1)]
     kv = [surf.VKnot(i) for i in range(1, surf.NbVKnots() + 1)]
@@ -213,7 +220,7 @@ def _face_flux(face, shift, axis):
 def divergence_props(solids, name) -> dict:
     """Mass properties from the divergence theorem on OCCT's exact faces (see
     :data:`DIVERGENCE` and :func:`_face_flux`), the flux taken along x; the flux along y
-    must agree to 1e-11 of each moment's scale, or this raises."""
+    must agree to 1e-11 of each moment's scale (V L^degree), or this raises."""
     solids = list(solids)
     shift = np.array(_reference_point(solids).Coord())
     res = []
@@ -225,9 +232,16 @@ def divergence_props(solids, name) -> dict:
                 tot += _face_flux(TopoDS.Face_s(exp.Current()), shift, axis)
                 exp.Next()
         res.append(tot)
-    scale = np.abs(res[0]).max()
-    if np.abs(res[0] - res[1]).max() > 1e-11 * scale:
-        raise RuntimeError(f"{name}: flux along x and along y disagree: {res[0] - res[1]}")
+    # each moment against its own scale: V L^degree, L the solids' box diagonal
+    box = Bnd_Box()
+    for so in solids:
+        BRepBndLib.Add_s(so, box)
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    L = math.dist((x0, y0, z0), (x1, y1, z1))
+    scale = abs(res[0][0]) * L ** np.array([0, 1, 1, 1, 2, 2, 2, 2, 2, 2], float)
+    rel = np.abs(res[0] - res[1]) / scale
+    if rel.max() > 1e-11:
+        raise RuntimeError(f"{name}: flux along x and along y disagree: {rel}")
     m = res[0]
     V = m[0]
     c = m[1:4] / V
@@ -238,7 +252,7 @@ def divergence_props(solids, name) -> dict:
             "inertia_com": inertia.tolist(),
             "method": "divergence theorem on OCCT's exact B-spline faces (flux along x, "
                       "Gauss per knot span; the flux along y agrees to "
-                      f"{np.abs(res[0] - res[1]).max() / scale:.1e}), solids moved to their "
+                      f"{rel.max():.1e} of V L^degree), solids moved to their "
                       "bbox centre: " + DIVERGENCE[name], "eps": None}
 
 

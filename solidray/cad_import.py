@@ -104,6 +104,9 @@ MAX_TRIM_BINS = 1 << 15
 FLATTEN_SAG_FRACTION = 0.25
 #: Most pieces one patch row or column is split into by the above.
 MAX_FLATTEN_SPLITS = 64
+#: A patch whose shorter side is under this fraction of the face's median shorter side
+#: (a sliver next to a knot) does not make its row or column split.
+FLATTEN_SLIVER_FRACTION = 0.25
 #: Per-patch sample grid (s and t) of the fit's own error measurement; the corners are
 #: interpolated exactly, the 1/2 points sit on the peak of the Hermite error.
 FIT_SAMPLES = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
@@ -450,7 +453,8 @@ def _split_pieces(c, k):
     """The k pieces of Bezier nets ``c (4, ...)`` (the curve index first) at s = m / k,
     by blossoming: piece [a, b] has control points ``B(a^(3 - j) b^j)``.  A piece's end
     (b, b, b) and the next one's start are the same operations on the same float, so
-    they are bitwise equal; at s = 0 and 1 the net's own end points come out exactly."""
+    they are bitwise equal; at s = 0 and 1 the net's own end points come out exactly
+    (a -0.0 may come out +0.0: equal in value, the same to the chip)."""
     ts = np.linspace(0.0, 1.0, k + 1)
     out = []
     for a, b in zip(ts[:-1], ts[1:]):
@@ -467,9 +471,10 @@ def _split_pieces(c, k):
 def flatten_grid(cp, ug, vg, rounds=4):
     """Split a face's patch grid where its patches bow (:data:`FLATTEN_SAG_FRACTION`).
 
-    Whole columns (u-cells) and rows (v-cells) are split, each into the most pieces any
-    of its patches asks for, so the grid stays a tensor grid whose patches meet edge to
-    edge, bitwise; the outer edges are kept bit for bit.  Splitting one way shortens the
+    Whole columns (u-cells) and rows (v-cells) are split, each into the most pieces one
+    of its patches asks for (slivers, under :data:`FLATTEN_SLIVER_FRACTION` of the face's
+    median short side, do not ask), so the grid stays a tensor grid whose patches meet
+    edge to edge (bitwise, but for the sign of a zero); the outer edges are kept.  Splitting one way shortens the
     sides the other way's sag is measured against, so this repeats (at most ``rounds``
     times) until no patch bows.  Returns ``(cp, ug, vg)``, unchanged where nothing bows;
     a split that would pass :data:`MAX_PATCHES_PER_FACE` is not made.
@@ -483,12 +488,17 @@ def flatten_grid(cp, ug, vg, rounds=4):
     for _ in range(rounds):
         side_s = np.linalg.norm(np.diff(cp, axis=2), axis=-1).sum(axis=2).max(axis=2)
         side_t = np.linalg.norm(np.diff(cp, axis=3), axis=-1).sum(axis=3).max(axis=2)
-        lim = FLATTEN_SAG_FRACTION * np.minimum(side_s, side_t)
+        short = np.minimum(side_s, side_t)
+        lim = FLATTEN_SAG_FRACTION * short
+        # A sliver (a knot just inside the face's bound) would ask for many pieces against
+        # its tiny side, and its row or column would split every patch of the face for
+        # it: patches much narrower than the face's typical one do not vote
+        votes = short >= FLATTEN_SLIVER_FRACTION * np.median(short)
         counts = []
         for axis, cells in ((2, 1), (3, 0)):
             sag = _curve_sag(cp, axis)
             k = np.ones(cp.shape[:2])
-            bow = (lim > 0.0) & (sag > lim)
+            bow = votes & (lim > 0.0) & (sag > lim)
             k[bow] = np.ceil(np.sqrt(sag[bow] / lim[bow]))
             counts.append(np.minimum(k.max(axis=cells), MAX_FLATTEN_SPLITS).astype(np.int64))
         ku, kv = counts
@@ -1477,8 +1487,9 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
 
     Returns
     -------
-    dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds, spread (dict of
-    the three relative differences; zeros where every face is analytic).
+    dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds (of the integrator
+    whose values these are), spread (dict of the three relative differences; zeros where
+    every face is analytic).
     """
     from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
     from OCP.BRepGProp import BRepGProp
@@ -1498,14 +1509,19 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
         return (props.Mass(), np.array(props.CentreOfMass().Coord()) + c,
                 np.array([[m.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)]))
 
+    t_setup = time.perf_counter() - t0
+    t1 = time.perf_counter()
     plain = GProp_GProps()
     BRepGProp.VolumeProperties_s(moved, plain, True)
     V, com, inertia = values(plain)
+    seconds = t_setup + time.perf_counter() - t1
     spread = {"volume": 0.0, "center_of_mass": 0.0, "inertia": 0.0}
     method = "BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss)"
     if _freeform(solid):
+        t1 = time.perf_counter()
         props = GProp_GProps()
         BRepGProp.VolumeProperties_s(moved, props, eps, True)
+        seconds = t_setup + time.perf_counter() - t1
         method = (f"BRepGProp.VolumeProperties_s(Eps={eps:g}, OnlyClosed=True); spread "
                   "against the plain Gauss variant")
         Vp, cp, Ip = V, com, inertia
@@ -1515,7 +1531,7 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
                   "center_of_mass": float(np.linalg.norm(com - cp)) / model.length_scale,
                   "inertia": float(np.linalg.norm(inertia - Ip)) / lmax}
     return {"volume": V, "center_of_mass": com, "inertia": inertia, "method": method,
-            "seconds": time.perf_counter() - t0, "spread": spread}
+            "seconds": seconds, "spread": spread}
 
 
 def occt_tessellation(model: "Model", index: int, tolerance: float, angular: float = 0.5):

@@ -60,7 +60,12 @@ def _fitted(model, tol, cache):
     if path is None or math.isclose(model.tolerance, rel * model.length_scale, rel_tol=1e-9):
         return model
     if rel not in cache:
-        cache[rel] = load_step(path, relative_tolerance=rel)
+        full = load_step(path, relative_tolerance=rel)
+        if len(full.solids) != len(model.solids):
+            # a model cut to one solid (Model.solid_model): the same solid of the new import
+            same = [i for i, s in enumerate(full.solids) if s.path == model.solids[0].path]
+            full = full.solid_model(same[0]) if len(model.solids) == 1 and same else model
+        cache[rel] = full
     return cache[rel]
 
 
@@ -125,7 +130,7 @@ def write_outputs(rows, out_dir, title="", spread=None) -> list:
 
     ``spread`` (the reference's ``spread``, :func:`solidray.cad_import.occt_mass_properties`):
     where OCCT's two integrators differ, the markdown says by how much and the plot draws
-    it as a dashed line: errors below it do not tell which program is off."""
+    it as a dotted line: errors below it do not tell which program is off."""
     spread = {k: v for k, v in (spread or {}).items() if v > 0.0}
     os.makedirs(out_dir, exist_ok=True)
     paths = []

@@ -1742,7 +1742,8 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 
 
 def _prepare(source, solid=None, tolerance=None):
-    """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import s).
+    """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import
+    s, the model's relative fit tolerance or None).
 
     A path is imported with the fit tolerance that ``tolerance`` asks for
     (:func:`solidray.tolerances.fit_tolerance_rel`)."""
@@ -1769,7 +1770,9 @@ def _prepare(source, solid=None, tolerance=None):
             fe = [f.fit_error for f in sm.faces]
             out.append((names[i], sm, sm.patches,
                         (lambda f, fe=fe: fe[f] if f >= 0 else 0.0)))
-        return out, getattr(model, "unit", "mm"), file, warnings, import_s
+        fit_rel = (float(model.tolerance) / float(model.length_scale)
+                   if hasattr(model, "tolerance") and hasattr(model, "length_scale") else None)
+        return out, getattr(model, "unit", "mm"), file, warnings, import_s, fit_rel
     if isinstance(source, PatchSet):
         ps = source
     else:
@@ -1785,7 +1788,7 @@ def _prepare(source, solid=None, tolerance=None):
         sub = PatchSet(sub.control_points, np.zeros(len(sub), np.int64), sub.face, sub.sign,
                        sub.param_map)
         out.append((names[i], sub, sub, lambda f: 0.0))
-    return out, "", file, warnings, import_s
+    return out, "", file, warnings, import_s, None
 
 
 def _select(names, wanted, paths):
@@ -1857,7 +1860,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     tolerance = _check_positive("tolerance", tolerance)
     density = _check_positive("density", density)
     t_start = time.perf_counter()
-    parts, unit, file, warnings, import_s = _prepare(source, solid, tolerance)
+    parts, unit, file, warnings, import_s, fit_rel = _prepare(source, solid, tolerance)
     t_start = time.perf_counter()
     cfg = kernel_config(tolerance, refine=refine) if config is None else config
     # The chip's shallow default leaves the odd grazing ray inconsistent; those are cast
@@ -1890,16 +1893,18 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                             converged=q.converged, cells=q.cells, max_level=q.max_level)
         ee = res.error_estimate
         imax = max(float(np.max(np.abs(res.principal_moments))), np.finfo(float).tiny)
-        over = [k for k, ref in (("volume", abs(res.volume)), ("center_of_mass", frame.diag),
-                                 ("inertia", imax))
+        refs = {"volume": abs(res.volume), "center_of_mass": frame.diag, "inertia": imax}
+        over = [k for k, ref in refs.items()
                 if not (volume_only and k != "volume") and ee[k] > tolerance * ref]
         if q.converged and over:
-            warnings.append(f"{name}: the error estimate of {', '.join(over)} exceeds the "
-                            f"tolerance (the fit term alone is "
-                            f"{ee['terms']['fit']['volume'] / abs(res.volume):.2g} of the "
-                            f"volume and {ee['terms']['fit']['inertia'] / imax:.2g} of the "
-                            f"largest moment: import with relative_tolerance="
-                            f"{tolerances.fit_tolerance_rel(tolerance):g})")
+            msg = f"{name}: the error estimate of {', '.join(over)} exceeds the tolerance"
+            share = max(ee["terms"]["fit"][k] / (tolerance * refs[k]) for k in over)
+            if share >= 0.5 and fit_rel:
+                # the fit term scales with the fit tolerance: aim it at 0.1 of the budget
+                msg += (f" (the fit term alone is {share:.2g} of it: import with "
+                        f"relative_tolerance={fit_rel * 0.1 / share:.2g}; this model's is "
+                        f"{fit_rel:.2g})")
+            warnings.append(msg)
         results.append(res)
         all_m.append((q.moments, errors, frame))
     total = _total(results, all_m, density, refine)
@@ -2050,7 +2055,8 @@ def occt_reference(model, names, density=1.0, selected=None):
     for o in out:
         r = o["center_of_mass"] - com
         I += o["inertia"] + o["volume"] * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
-    # the total's spread: the largest of its solids' (each relative to its own solid)
+    # the total's spread: the largest of its solids' (each relative to its own solid): an
+    # indication of how far OCCT's integrators disagree, not a bound on the total's
     total = {"volume": V, "center_of_mass": com, "inertia": I,
              "spread": {k: max(o["spread"][k] for o in out) for k in out[0]["spread"]}}
     res = []

@@ -195,6 +195,18 @@ def test_flatten_grid_splits_bowed_patches_exactly():
     flat[..., 2] = 0.0
     same = flatten_grid(flat[None, None], ug, vg)
     assert same[0].shape == (1, 1, 4, 4, 3) and np.array_equal(same[0][0, 0], flat)
+    # a sliver column (a knot just inside the bound) that bows against its tiny width does
+    # not make the whole face split: the grid of a flat 20 x 20 patch beside it stays 2 x 1
+    wide = np.zeros((4, 4, 3))
+    wide[..., 0] = 1.0 + 20.0 * s[:, None]
+    wide[..., 1] = 20.0 * s[None, :]
+    sliver = np.zeros((4, 4, 3))
+    sliver[..., 0] = 1.0 - 1e-3 + 1e-3 * s[:, None]
+    sliver[..., 1] = 20.0 * s[None, :]
+    sliver[..., 2] = np.array([0.0, 0.01, 0.01, 0.0])[None, :]
+    two = np.stack([sliver, wide])[:, None]
+    got = flatten_grid(two, np.array([0.0, 0.001, 1.0]), np.array([0.0, 1.0]))
+    assert got[0].shape[:2] == (2, 1)
 
 
 def test_bowed_faces_are_split_and_straight_ones_are_not(models):
