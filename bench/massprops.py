@@ -1,8 +1,9 @@
 """Benchmark of solidray.massprops against OCCT on every models/ part; not a test.
 
     python bench/massprops.py [--tolerance 1e-6 | --tolerances 1e-4,1e-5,1e-6] [--max-rays N]
-                              [--threads T] [MODEL ...]
+                              [--threads T] [--fit REL] [MODEL ...]
     python bench/massprops.py --depths [--tolerance 1e-6] [--max-rays 60000] [MODEL ...]
+    python bench/massprops.py --flatten-ab 3 [--tolerance 1e-6] [MODEL ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -12,7 +13,10 @@ principal moment.  ``ok`` says whether the errors meet the targets of issue 5 (1
 the smallest ratio of estimate to actual error (how pessimistic the estimate is).  The
 target of 2 s per part (after import) is checked in the '<=2s' column; each model is
 imported at the fit tolerance each tolerance asks for (``tolerances.fit_tolerance_rel``),
-as the CLI does, and 'import' gives that import's seconds.  ``--tolerances`` runs each model
+as the CLI does (``--fit REL`` imports at REL instead), and 'import' gives that import's
+seconds; 'fit V' and 'fit I' are the fit term's volume and inertia estimates as shares of
+the tolerance.  ``--flatten-ab ROUNDS`` times every model with and without the import's
+splitting of bowed patches (``cad_import.FLATTEN_SAG_FRACTION``), in turns.  ``--tolerances`` runs each model
 at several tolerances (error against rays and seconds).
 
 ``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
@@ -54,6 +58,44 @@ def errors(p, name, diag):
     ee = p.error_estimate
     est = (ee["volume"] / V, ee["center_of_mass"] / diag, ee["inertia"] / lmax)
     return act, est
+
+
+def fit_shares(p, name, diag):
+    """The fit term's estimates in the relative forms of :func:`errors`."""
+    r = REF["models"][name]["total"]["occt"]
+    lmax = float(np.linalg.eigvalsh(np.array(r["inertia_com"])).max())
+    f = p.error_estimate["terms"]["fit"]
+    return f["volume"] / r["volume"], f["center_of_mass"] / diag, f["inertia"] / lmax
+
+
+def flatten_ab(names, tol, rounds, threads, max_rays):
+    """Each model imported twice, with cad_import's splitting of bowed patches and with it
+    off (FLATTEN_SAG_FRACTION = inf), then ``mass_properties`` timed on both in turns."""
+    from solidray import cad_import
+    print(f"tolerance {tol:g}, {rounds} rounds in turns; seconds after import (median), "
+          f"ratio = median over rounds of off / on")
+    print(f"{'model':18s} {'P off':>6s} {'P on':>6s} {'s off':>6s} {'s on':>6s} {'off/on':>6s} "
+          f"{'rays off':>8s} {'rays on':>8s} {'rep off':>7s} {'rep on':>6s}")
+    keep = cad_import.FLATTEN_SAG_FRACTION
+    for name in names:
+        path = ROOT / "models" / REF["models"][name]["file"]
+        try:
+            cad_import.FLATTEN_SAG_FRACTION = np.inf
+            off = load_step(path, relative_tolerance=fit_tolerance_rel(tol))
+        finally:
+            cad_import.FLATTEN_SAG_FRACTION = keep
+        on = load_step(path, relative_tolerance=fit_tolerance_rel(tol))
+        t = np.zeros((rounds, 2))
+        res = [None, None]
+        for r in range(rounds):
+            for i, m in enumerate((off, on)):
+                res[i] = mass_properties(m, tol, threads=threads, max_rays=max_rays)
+                t[r, i] = res[i].seconds
+        med = np.median(t, axis=0)
+        print(f"{name:18s} {len(off.patches):6d} {len(on.patches):6d} {med[0]:6.2f} "
+              f"{med[1]:6.2f} {np.median(t[:, 0] / t[:, 1]):6.2f} {res[0].total.rays:8d} "
+              f"{res[1].total.rays:8d} {res[0].total.repaired_rays:7d} "
+              f"{res[1].total.repaired_rays:6d}", flush=True)
 
 
 def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
@@ -112,12 +154,20 @@ def main(argv=None) -> None:
     ap.add_argument("--max-rays", type=int, default=None, help="ray budget per solid")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--depths", action="store_true", help="measure the chip depth instead")
+    ap.add_argument("--fit", type=float, default=None,
+                    help="import at this relative fit tolerance instead of the tolerance's")
+    ap.add_argument("--flatten-ab", type=int, default=0, metavar="ROUNDS",
+                    help="time each model with and without cad_import's splitting of bowed "
+                         "patches, in turns, ROUNDS rounds, instead")
     args = ap.parse_args(argv)
     names = args.models or sorted(REF["models"])
     warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
     mass_properties(warm, 1e-1)   # numba cache, thread pool
     if args.depths:
         depths(names, args.tolerance, args.max_rays or 60_000, args.threads)
+        return
+    if args.flatten_ab:
+        flatten_ab(names, args.tolerance, args.flatten_ab, args.threads, args.max_rays)
         return
     tols = ([float(x) for x in args.tolerances.split(",")] if args.tolerances
             else [args.tolerance])
@@ -126,21 +176,25 @@ def main(argv=None) -> None:
     head = (f"{'model':18s} {'tol':>6s} {'P':>5s} {'s':>7s} {'rays':>8s} {'cells':>6s} "
             f"{'lvl':>3s} {'inc/rep':>7s} {'vol err':>8s} {'(est)':>8s} {'com err':>8s} "
             f"{'(est)':>8s} {'I err':>8s} {'(est)':>8s} {'est/err':>7s} {'ok':>3s} "
-            f"{'bound':>5s} {'<=2s':>4s} {'import':>6s}")
+            f"{'bound':>5s} {'<=2s':>4s} {'import':>6s} {'fit V':>7s} {'fit I':>7s}")
     print(head)
     print("-" * len(head))
     for name in names:
+        imported = {}
         for tol in tols:
             # imported at the fit tolerance this tolerance asks for, as the CLI does
-            t0 = time.perf_counter()
-            model = load_step(ROOT / "models" / REF["models"][name]["file"],
-                              relative_tolerance=fit_tolerance_rel(tol))
-            t_imp = time.perf_counter() - t0
+            rel = fit_tolerance_rel(tol) if args.fit is None else args.fit
+            if rel not in imported:
+                t0 = time.perf_counter()
+                imported[rel] = (load_step(ROOT / "models" / REF["models"][name]["file"],
+                                           relative_tolerance=rel), time.perf_counter() - t0)
+            model, t_imp = imported[rel]
             t0 = time.perf_counter()
             mp = mass_properties(model, tol, threads=args.threads, max_rays=args.max_rays)
             sec = time.perf_counter() - t0
             p = mp.total
             act, est = errors(p, name, model.length_scale)
+            fit = fit_shares(p, name, model.length_scale)
             ok = act[0] <= 1e-6 and act[1] <= 1e-6 and act[2] <= 1e-5
             bound = all(a <= e for a, e in zip(act, est))
             ratio = min(e / a if a > 0 else np.inf for a, e in zip(act, est))
@@ -150,7 +204,7 @@ def main(argv=None) -> None:
                   f"{act[0]:8.1e} {est[0]:8.1e} {act[1]:8.1e} {est[1]:8.1e} {act[2]:8.1e} "
                   f"{est[2]:8.1e} {ratio:7.3g} {'yes' if ok else 'no':>3s} "
                   f"{'yes' if bound else 'NO':>5s} {'yes' if sec <= 2 else 'no':>4s} "
-                  f"{t_imp:6.2f}{conv}",
+                  f"{t_imp:6.2f} {fit[0] / tol:7.3f} {fit[2] / tol:7.3f}{conv}",
                   flush=True)
 
 

@@ -148,8 +148,7 @@ PLAIN_GAUSS = {
 DIVERGENCE = {
     "loft": "OCCT's adaptive Eps variant is off by 8.8e-5 in int y^2 dV (3.4e-5 of the largest "
             "principal moment) and its plain Gauss variant by 3.7e-4 in the volume; the "
-            "fluxes along x and along y agree to 6e-16, the volume equals the Eps variant's "
-            "to 2e-16, and trimesh on OCCT's 1e-3, 3e-4, 1e-4 mm tessellations approaches "
+            "volume here equals the Eps variant's to 2e-16, and trimesh on OCCT's 1e-3, 3e-4, 1e-4 mm tessellations approaches "
             "these values (Ixx 4863930, 4863975, 4863994 against 4864003 here and 4864114 "
             "from the Eps variant)",
 }

@@ -861,14 +861,15 @@ def _gather(parts, bounds, nr, nt, mapper) -> Hits:
     tt = np.empty((2, n))
     normal = np.empty((n, 3))
     cnt = np.zeros((4, nr), np.int64)
-    # Split the chunks into nt runs of about n / nt rows (plus one per ray, for counters)
+    # Split the chunks into nt runs of about n / nt rows (plus one per ray, for counters);
+    # the cuts are nondecreasing (searchsorted on a cumulative sum)
     cuts = [0, len(parts)]
     if len(parts) > 1 and nt > 1:
         load = np.cumsum(sizes + np.array([b[1] - b[0] for b in bounds], np.int64))
         cuts[1:1] = [int(np.searchsorted(load, load[-1] * k / nt)) + 1 for k in range(1, nt)]
 
     def copy(k):
-        for c in range(cuts[k], max(cuts[k], cuts[k + 1])):
+        for c in range(cuts[k], cuts[k + 1]):
             oi, of, cc, _ = parts[c]
             _columns(oi, of, cc, off[c], bounds[c][0], ray, patch, depth, uv, tt, normal, cnt)
 

@@ -96,11 +96,11 @@ MAX_TRIM_BINS = 1 << 15
 #: of the patch's shorter side, into ``ceil(sqrt(sag / (fraction x side)))`` pieces (the
 #: sag falls as 1/k^2), so that the chip's boxes and the culling's hulls hug the surface.
 #: A long, bowed patch (a revolved profile fitted as 4-degree strips along it) has boxes
-#: and projected hulls much wider than the surface: measured on the mass-property rays of
-#: models/vase.step and a revolved spline (``/work/exp8/aspect2.py``), splitting at 0.25
-#: cut subdivisions per ray 64.6 -> 32.3 and 73.5 -> 31.1 and the chip's time 2.0x and 2.4x
-#: (3.6x and 4x the patches); the cylinder and torus have no such patches (sag/side
-#: <= 0.04) and are left as they are.
+#: and projected hulls much wider than the surface.  Measured with ``python
+#: bench/massprops.py --flatten-ab 3`` (tolerance 1e-6, splitting off / on, in turns):
+#: vase 386 -> 2050 patches, 3.45 -> 1.69 s (2.04x), repaired rays 202 -> 21; loft 9 -> 20
+#: patches, 3.05 -> 2.50 s (1.22x), 1736 -> 738; the torus and cylinder have no such
+#: patches (sag/side <= 0.04): the same patches and rays.
 FLATTEN_SAG_FRACTION = 0.25
 #: Most pieces one patch row or column is split into by the above.
 MAX_FLATTEN_SPLITS = 64
@@ -474,9 +474,9 @@ def flatten_grid(cp, ug, vg, rounds=4):
     Whole columns (u-cells) and rows (v-cells) are split, each into the most pieces one
     of its patches asks for (slivers, under :data:`FLATTEN_SLIVER_FRACTION` of the face's
     median short side, do not ask), so the grid stays a tensor grid whose patches meet
-    edge to edge (bitwise, but for the sign of a zero); the outer edges are kept.  Splitting one way shortens the
-    sides the other way's sag is measured against, so this repeats (at most ``rounds``
-    times) until no patch bows.  Returns ``(cp, ug, vg)``, unchanged where nothing bows;
+    edge to edge (bitwise, but for the sign of a zero); the outer edges are kept.
+    Splitting one way shortens the sides the other way's sag is measured against, so this
+    repeats (at most ``rounds`` times) until no patch bows.  Returns ``(cp, ug, vg)``, unchanged where nothing bows;
     a split that would pass :data:`MAX_PATCHES_PER_FACE` is not made.
 
     Parameters
@@ -981,7 +981,9 @@ def face_patches(face, tol, snap=None):
         err = float(patch_errors(cp, ug, vg, ad).max())
     else:
         cp, ug, vg, err, converged = hermite_fit(ad, bounds, tol, snap)
-    # Split bowed patches (the same surface: the measured fit error stands)
+    # Split bowed patches (the same surface: the measured fit error stands), then close
+    # seams and poles again: a split's convex combinations of a collapsed edge's equal
+    # points can differ from them by rounding
     cp, ug, vg = flatten_grid(cp, ug, vg)
     snap_patch_grid(cp, snap)
     return dict(surface_type=typ, bounds=bounds, loops=loops, cp=cp, ug=ug, vg=vg,

@@ -73,17 +73,18 @@ def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5
                      chips=((12, 9), (16, 13), (24, 12), (24, 16), (24, 21)), chip_tolerance=1e-2,
                      deflections_rel=(1e-2, 1e-3, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7, 1e-7),
                      max_seconds=60.0,
-                     solid=0, progress=None):
+                     solid=0, progress=None, reference=None):
     """Rows of (method, setting, seconds, relative errors) for one solid of a model.
 
     Each sequence stops after the first run that takes longer than ``max_seconds``.  A
     warm-up run at the coarsest tolerance comes first, untimed, so that numba's compilation
     is not counted.  Each solidray tolerance runs on the model imported at the fit
     tolerance it asks for, as ``solidray massprops`` does (the import is not timed).
+    ``reference``: OCCT's values for the solid (:func:`solidray.massprops.occt_reference`),
+    computed here when not given.
     """
     from .kernel import KernelConfig
-    refs, _ = occt_reference(model, None, 1.0, [solid])
-    ref = refs[0]
+    ref = occt_reference(model, None, 1.0, [solid])[0][0] if reference is None else reference
     diag = model.length_scale
     rows = []
 
@@ -211,14 +212,15 @@ def run(args) -> int:
     if not all(math.isfinite(t) and t > 0 for t in tols):
         raise ValueError("--tolerances must all be positive")
     tty = sys.stderr.isatty()
-    rows = convergence_rows(model, tols, max_seconds=args.max_seconds, solid=idx,
+    ref = occt_reference(model, None, 1.0, [idx])[0][0]
+    rows = convergence_rows(model, tols, max_seconds=args.max_seconds, solid=idx, reference=ref,
                             progress=(lambda s: print(f"\r{s:60s}", end="", file=sys.stderr))
                             if tty else None)
     if tty:
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     name = os.path.basename(args.file)
-    spread = occt_reference(model, None, 1.0, [idx])[0][0]["spread"]
-    for p in write_outputs(rows, args.out, f"{name}, solid {model.solids[idx].name}", spread):
+    for p in write_outputs(rows, args.out, f"{name}, solid {model.solids[idx].name}",
+                           ref["spread"]):
         print(p)
     with open(os.path.join(args.out, "convergence.md")) as fh:
         print(fh.read())

@@ -1741,7 +1741,7 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 # Sources
 
 
-def _prepare(source, solid=None, tolerance=None):
+def _prepare(source, solid, tolerance):
     """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import
     s, the model's relative fit tolerance or None).
 
@@ -1753,10 +1753,8 @@ def _prepare(source, solid=None, tolerance=None):
     import_s = 0.0
     if from_path:
         from .cad_import import load_step
-        rel = (tolerances.FIT_TOLERANCE_REL if tolerance is None
-               else tolerances.fit_tolerance_rel(tolerance))
         t0 = time.perf_counter()
-        source = load_step(source, relative_tolerance=rel)
+        source = load_step(source, relative_tolerance=tolerances.fit_tolerance_rel(tolerance))
         import_s = time.perf_counter() - t0
     if hasattr(source, "patches") and hasattr(source, "solids") and hasattr(source, "solid_model"):
         model = source

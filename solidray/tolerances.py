@@ -52,11 +52,12 @@ FIT_TOLERANCE_REL = 1e-7
 #: :func:`fit_tolerance_rel`).  The fit term is about area x fit error, times r^2 for the
 #: inertia (the surface lies at the solid's largest radii): relative to the volume that is
 #: the relative fit tolerance times diag x A / V (10-60 for compact to thin parts), and a
-#: few times more for the inertia.  Measured at tolerance 1e-6 on models/ (fit 1e-8,
-#: session 8): the fit term is 0.005-0.14 of the tolerance for the volume and 0.04-0.5 of
-#: it for the inertia (cone 0.51); with the fixed 1e-7 the inertia's was 0.1-1.4 of it
-#: (cone 2.9), which left the quadrature only MASSPROPS_QUADRATURE_FLOOR and could not
-#: meet the tolerance at all.
+#: few times more for the inertia.  Measured at tolerance 1e-6 on models/ with ``python
+#: bench/massprops.py`` (fit 1e-8) and ``... --fit 1e-7`` (its 'fit V', 'fit I' columns):
+#: at 1e-8 the fit term is at most 0.14 of the tolerance for the volume (torus) and 0.51
+#: for the inertia (cone; 0.22 or less for the rest); at the fixed 1e-7 it was up to 0.96
+#: and 1.43 (cone 2.9), which left the quadrature only MASSPROPS_QUADRATURE_FLOOR and
+#: could not meet the tolerance at all.
 FIT_PER_MASS_TOLERANCE = 1e-2
 
 #: Bounds of that relative fit tolerance.  Below 1e-10 the twist's finite differences
