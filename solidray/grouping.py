@@ -615,11 +615,11 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
         ox, oy, oz = o[ray[k], 0], o[ray[k], 1], o[ray[k], 2]
         dx, dy, dz = d[ray[k], 0], d[ray[k], 1], d[ray[k], 2]
         uu, vv, tt = u[k], v[k], t[k]
+        res = np.nan   # the residual at (uu, vv, tt), once known
         for _ in range(iterations):
             sx, sy, sz, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, uu, vv)
-            ok, s0, s1, s2 = _lu_solve3(ux, vx, -dx, uy, vy, -dy, uz, vz, -dz,
-                                        sx - ox - tt * dx, sy - oy - tt * dy,
-                                        sz - oz - tt * dz)
+            rx, ry, rz = sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz
+            ok, s0, s1, s2 = _lu_solve3(ux, vx, -dx, uy, vy, -dy, uz, vz, -dz, rx, ry, rz)
             if not ok:
                 break   # singular: no step, now or later
             # Damp steps that leave the neighbourhood of the patch
@@ -627,10 +627,14 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
             v1 = vv - _clip(s1, -1.0, 1.0)
             t1 = tt - _clip(s2, -1.0, 1.0)
             if _same(u1, uu) and _same(v1, vv) and _same(t1, tt):
-                break   # a fixed point: the remaining steps would repeat this one
+                # a fixed point: the remaining steps would repeat this one, and the
+                # residual is the one just evaluated at (uu, vv, tt)
+                res = _norm3(rx, ry, rz)
+                break
             uu, vv, tt = u1, v1, t1
-        sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
-        res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
+        if np.isnan(res):
+            sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
+            res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
         if not (np.isfinite(res) and res <= residual_rel * size[p]
                 and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
             u[k] = _clip(u[k], 0.0, 1.0)
@@ -642,12 +646,14 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
         t_lo[k] = _minimum(t_lo[k], tt - band)
         t_hi[k] = _maximum(t_hi[k], tt + band)
         # Off the domain by more than the band, measured through |Su|, |Sv| at the edge
-        _, _, _, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, _clip(uu, 0.0, 1.0),
-                                                        _clip(vv, 0.0, 1.0))
-        su = band / _norm3(ux, uy, uz)
-        sv = band / _norm3(vx, vy, vz)
-        if uu < -su or uu > 1 + su or vv < -sv or vv > 1 + sv:
-            keep[k] = False
+        # (a root on the domain is never off it: no evaluation needed)
+        if not (0.0 <= uu <= 1.0 and 0.0 <= vv <= 1.0):
+            _, _, _, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, _clip(uu, 0.0, 1.0),
+                                                            _clip(vv, 0.0, 1.0))
+            su = band / _norm3(ux, uy, uz)
+            sv = band / _norm3(vx, vy, vz)
+            if uu < -su or uu > 1 + su or vv < -sv or vv > 1 + sv:
+                keep[k] = False
         u[k] = _clip(uu, 0.0, 1.0)
         v[k] = _clip(vv, 0.0, 1.0)
         t[k] = tt
