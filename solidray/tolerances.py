@@ -236,12 +236,14 @@ MASSPROPS_MAX_LEVEL = 18
 MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
-#: (its error estimate is then larger than the tolerance, and reported).  300,000 rays is
-#: 1.2-3.6 s per solid on a 2-core machine (``python bench/massprops.py --tolerance
-#: 1e-6``, sessions 5 and 6); raise it with ``max_rays`` /
-#: ``--max-rays`` for tighter tolerances: at 1e-6 and a 2M budget, 12 of the 16 models
-#: converged within 0.3-1.8M rays (4-24 s) in session 3, but loft took 146-217 s.
-MASSPROPS_MAX_RAYS = 300_000
+#: (its error estimate is then larger than the tolerance, and reported).  It is a ray
+#: count, not a time, so that the result does not depend on the machine.  At the default
+#: tolerance 1e-6 (``python bench/massprops.py --max-rays N``, session 9, 2-core machine):
+#: with 300,000 only the cone converged and plate_many_holes missed the volume target
+#: (2.3e-6); with 1,000,000, 10 of the 16 models converge (0.23-0.84M rays, 0.9-4.1 s),
+#: every model meets the accuracy targets, and the six that stop at the budget take 3.9-5.8 s
+#: (loft 13.6 s: its rays near the silhouettes graze large B-spline patches).
+MASSPROPS_MAX_RAYS = 1_000_000
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
 #: miss entirely must not get a zero scale).

@@ -3,7 +3,7 @@ solids against the divergence theorem (written here, independent of solidray), S
 against OCCT, the error estimate against the actual error, determinism, and the CLI.
 
 Budget: at the default tolerance 1e-6 every model that meets the targets is compared with
-OCCT here (3-7 s each); a model too slow for the suite would be listed in
+OCCT here (1-7 s each, loft 15 s); a model too slow for the suite would be listed in
 ``DEFAULT_SLOW`` and run with ``SOLIDRAY_SLOW_TESTS=1``; those that do not meet them are
 strict xfails with the figures measured by ``python bench/massprops.py``.  The other model comparisons run at a coarse tolerance where the
 estimate must still bound the error.
@@ -381,19 +381,17 @@ def test_model_coarse_against_occt(name):
                 assert e2[k] <= est2[k], (name, i, k)
 
 
-# Default tolerance 1e-6, default ray budget (300k rays per solid).  Measured with
-# `python bench/massprops.py --tolerances 1e-4,1e-6` (2-core machine): 3-7 s per model;
-# no model's estimate reaches 1e-6 within the budget except cone, but the actual errors
-# meet the targets on 15 of the 16 models (vase and loft against their corrected references:
-# see models/make_models.py PLAIN_GAUSS and DIVERGENCE), and every estimate bounds its error.  Those run
-# here; those that do not meet them are strict xfails, with the measured figures.
+# Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
+# `python bench/massprops.py` (2-core machine, session 9): 0.9-5.8 s per model (loft
+# 13.6 s); 10 of the 16 converge, the actual errors meet the targets on all 16 (vase and
+# loft against their corrected references: see models/make_models.py PLAIN_GAUSS and
+# DIVERGENCE), and every estimate bounds its error.  A model that does not meet them
+# would be a strict xfail here, with the measured figures.
 DEFAULT_FAST = ["assembly_two", "box_with_holes", "bspline_block", "cone", "cylinder",
                 "far_from_origin", "filleted_bracket", "huge_sphere", "loft", "nurbs_sphere",
-                "shelled_box", "sphere", "tiny_part", "torus", "vase"]
+                "plate_many_holes", "shelled_box", "sphere", "tiny_part", "torus", "vase"]
 DEFAULT_SLOW = {}
-_MEASURED = {
-    "plate_many_holes": "volume error 2.3e-6 at 304k rays, estimate 8.2e-5 (not converged)",
-}
+_MEASURED = {}
 
 
 def _default_params():
