@@ -1020,6 +1020,37 @@ def _hidden_share(gx):
     return float(max(edge, between)), float(gaps.max())
 
 
+class _Rows:
+    """Rows appended block by block, read as one array: a buffer that doubles when full,
+    so that reading after every append costs no copy of what came before (a list joined
+    by np.concatenate each round would).  ``rows`` is a view, valid until the next
+    append."""
+
+    def __init__(self):
+        self._buf = None
+        self._n = 0
+
+    def __len__(self):
+        return self._n
+
+    def append(self, block):
+        block = np.asarray(block)
+        k = block.shape[0]
+        if self._buf is None:
+            self._buf = np.empty((max(2 * k, 16),) + block.shape[1:], block.dtype)
+        elif self._n + k > self._buf.shape[0]:
+            grown = np.empty((max(2 * self._buf.shape[0], self._n + k),) + self._buf.shape[1:],
+                             self._buf.dtype)
+            grown[:self._n] = self._buf[:self._n]
+            self._buf = grown
+        self._buf[self._n:self._n + k] = block
+        self._n += k
+
+    @property
+    def rows(self):
+        return self._buf[:self._n]
+
+
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True) -> QuadratureResult:
@@ -1079,12 +1110,12 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     tmax = max(abs(frame.t_hi), abs(frame.t_lo))
 
     # Cell store
-    lvl_l, ci_l, cj_l = [], [], []
-    sigf_l, csig_l, Tf_l = [], [], []     # per cell: its rays' signatures (k, n*n), corners' (k, 4)
-    ray_l = []      # per evaluation: a, b, T, sig, ncross, weights (k, n*n, ...), rect (k, 4)
+    lvl_l, ci_l, cj_l = _Rows(), _Rows(), _Rows()
+    sigf_l, csig_l, Tf_l = _Rows(), _Rows(), _Rows()  # per cell: its rays' signatures (k, n*n), corners' (k, 4)
+    ray_l = []      # per evaluation: a, b, T, sig, ncross, weights, faces (k, n*n, ...), rect (k, 4)
     use_model = [bool(singular)]
     gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
-    Q_l, B_l, uni_l, sig_l, badb_l = [], [], [], [], []
+    Q_l, B_l, uni_l, sig_l = _Rows(), _Rows(), _Rows(), _Rows()
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
               "hidden": 0}
 
@@ -1142,7 +1173,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         B[:, 3] = _cell_sums(a, b, Dbad, w, n * n, True)
         sig = res.sig.reshape(k, n * n)
         uni = np.all(sig == sig[:, :1], axis=1) & np.all(csig == sig[:, :1], axis=1)
-        start = sum(x.shape[0] for x in lvl_l)
+        start = len(lvl_l)
         lvl_l.append(lvl)
         ci_l.append(ci)
         cj_l.append(cj)
@@ -1153,30 +1184,21 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         sigf_l.append(sig)
         Tf_l.append(res.T.reshape(k, n * n, 3))
         csig_l.append(csig)
-        badb_l.append(B[:, 3])
         if use_model[0]:
-            ray_l.append((a.reshape(k, n * n), b.reshape(k, n * n),
-                          res.T.reshape(k, n * n, 3), sig,
-                          np.asarray(nc[:m]).reshape(k, n * n), w.reshape(k, n * n),
-                          np.asarray(fs[:m]).reshape(k, n * n, -1),
-                          np.column_stack([frame.lo[0] + ci * ha, frame.lo[0] + (ci + 1) * ha,
-                                           frame.lo[1] + cj * hb, frame.lo[1] + (cj + 1) * hb])))
+            rect = np.column_stack([frame.lo[0] + ci * ha, frame.lo[0] + (ci + 1) * ha,
+                                    frame.lo[1] + cj * hb, frame.lo[1] + (cj + 1) * hb])
+            ray_l.append((a.reshape(k, n * n), b.reshape(k, n * n), res.T.reshape(k, n * n, 3),
+                          sig, np.asarray(nc[:m]).reshape(k, n * n), w.reshape(k, n * n),
+                          np.asarray(fs[:m]).reshape(k, n * n, -1), rect))
         return np.arange(start, start + k)
 
-    joined = {}
-
-    def cat(lst):
-        # The stores only grow (by append), so a list's join is kept until it grows
-        hit = joined.get(id(lst))
-        if hit is None or hit[0] != len(lst):
-            hit = (len(lst), np.concatenate(lst) if len(lst) > 1 else lst[0])
-            joined[id(lst)] = hit
-        return hit[1]
+    def cat(store):
+        return store.rows
 
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
-    Q0 = Q_l[0].sum(axis=0)
+    Q0 = Q_l.rows.sum(axis=0)
     scale = _moment_scales(Q0, frame, volume_only)
     # What the budget terms known up front leave the quadrature (propagated like the
     # reported estimates), but never less than the floor share
@@ -1194,6 +1216,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaf_unc = np.zeros((0, 10))
     leaf_same = np.zeros(0, bool)
     leaf_kind = np.zeros(0, np.int64)
+    leaf_phid = np.zeros(0, bool)
+    leaf_pdT = np.zeros((0, 3))
     rounds = 0
     converged = False
     deepest = 0
@@ -1239,6 +1263,16 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
         force = ~same & (L + 1 < struct_level)
+        # Child-corner rays that no value ray agrees with (fixed once the children are
+        # cast; a leaf whose rays and corners all agree has none)
+        phid = np.zeros(frontier.shape[0], bool)
+        pdT = np.zeros((frontier.shape[0], 3))
+        ns = np.flatnonzero(~same)
+        if ns.size:
+            phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], cat(ci_l), cat(cj_l), cat(sigf_l),
+                                              cat(csig_l), cat(Tf_l), corner_T, top, kmul)
+        leaf_phid = np.concatenate([leaf_phid, phid])
+        leaf_pdT = np.concatenate([leaf_pdT, pdT])
         leaf_cell = np.concatenate([leaf_cell, frontier])
         leaf_kids = np.concatenate([leaf_kids, kids])
         leaf_err = np.concatenate([leaf_err, err])
@@ -1248,13 +1282,14 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_unc = np.concatenate([leaf_unc, unc_f])
         leaf_same = np.concatenate([leaf_same, same])
         leaf_kind = np.concatenate([leaf_kind, model_kind])
-        # Structure that no value ray sees, charged (recomputed every round: neighbours'
-        # finer corner rays appear)
+        # Structure that no value ray sees, charged (the boundary part is recomputed every
+        # round: neighbours' finer corner rays appear)
         lv = cat(lvl_l)[leaf_cell]
         can = lv + 2 <= max_level
         hidden, charge = _hidden_structure(
             leaf_cell, leaf_kids, lv, cat(ci_l), cat(cj_l), cat(sigf_l), cat(csig_l),
-            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share)
+            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share,
+            probe=(leaf_phid, leaf_pdT))
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
         s = (leaf_err_all / scale).max(axis=1)
@@ -1301,6 +1336,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
         leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
         leaf_kind = leaf_kind[keep]
+        leaf_phid, leaf_pdT = leaf_phid[keep], leaf_pdT[keep]
     Ball = cat(B_l)
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
@@ -1330,8 +1366,51 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                              else np.zeros(order.shape[0], bool)))
 
 
+def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul):
+    """The child-corner part of :func:`_hidden_structure` for leaves with children
+    ``kids`` (m, 4) at levels ``lvl`` (m,): which leaves a child's corner ray sees a
+    signature that none of their value rays has, and per ray sum the largest (over such
+    probes) smallest difference to a value ray, ``dT`` (m, 3).  It depends only on the
+    leaf's own rays, so it is computed once, when the leaf is made.
+
+    Returns
+    -------
+    hidden : (m,) bool
+    dT : (m, 3) float
+    """
+    m = kids.shape[0]
+    hidden = np.zeros(m, bool)
+    dT = np.zeros((m, 3))
+    blk = 2048
+    for st in range(0, m, blk):
+        sl = slice(st, min(m, st + blk))
+        kk = kids[sl]
+        k = kk.shape[0]
+        vals = sigf[kk].reshape(k, -1)                          # (k, 4 r)
+        vT = Tf[kk].reshape(k, -1, 3)
+        probes = csig[kk].reshape(k, -1)                         # (k, 16)
+        seen = (probes[:, :, None] == vals[:, None, :]).any(axis=2)
+        hid = ~seen.all(axis=1)
+        if hid.any():
+            ii = np.flatnonzero(hid)
+            # the children's corner keys, as evaluate made them
+            L = lvl[sl][ii] + 1
+            sh = (top - L)[:, None, None]
+            kci = ci[kk[ii]][:, :, None]
+            kcj = cj[kk[ii]][:, :, None]
+            gi = (kci + np.array([0, 1, 0, 1])[None, None]) << sh
+            gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
+            keys = (gi * kmul + gj).reshape(ii.size, -1)
+            pT = np.array([corner_T[x] for x in keys.ravel().tolist()]).reshape(ii.size, -1, 3)
+            diff = np.abs(pT[:, :, None, :] - vT[ii][:, None, :, :]).min(axis=2)  # (i, 16, 3)
+            diff[seen[ii]] = 0.0
+            dT[st + ii] = diff.max(axis=1)
+            hidden[st + ii] = True
+    return hidden, dT
+
+
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
-                      kmul, frame, span, nx, ny, share):
+                      kmul, frame, span, nx, ny, share, probe=None):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
@@ -1363,6 +1442,8 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     share : (2,) float
         Shares of a leaf's area charged when a child's corner ray, or only a boundary ray,
         sees the structure (:func:`_hidden_share`).
+    probe : ((m,) bool, (m, 3) float), optional
+        :func:`_probe_hidden` of these leaves, if already known.
 
     Returns
     -------
@@ -1381,33 +1462,10 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     b0 = frame.lo[1] + cj[cells] * hb
     amax = np.maximum(np.abs(a0), np.abs(a0 + ha))
     bmax = np.maximum(np.abs(b0), np.abs(b0 + hb))
-    dT = np.zeros((m, 3))
-    blk = 2048
-    for st in range(0, m, blk):
-        sl = slice(st, min(m, st + blk))
-        kk = kids[sl]
-        k = kk.shape[0]
-        vals = sigf[kk].reshape(k, -1)                          # (k, 4 r)
-        vT = Tf[kk].reshape(k, -1, 3)
-        probes = csig[kk].reshape(k, -1)                         # (k, 16)
-        seen = (probes[:, :, None] == vals[:, None, :]).any(axis=2)
-        hid = ~seen.all(axis=1)
-        if hid.any():
-            ii = np.flatnonzero(hid)
-            # the children's corner keys, as evaluate made them
-            L = lvl[sl][ii] + 1
-            sh = (top - L)[:, None, None]
-            kci = ci[kk[ii]][:, :, None]
-            kcj = cj[kk[ii]][:, :, None]
-            gi = (kci + np.array([0, 1, 0, 1])[None, None]) << sh
-            gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
-            keys = (gi * kmul + gj).reshape(ii.size, -1)
-            pT = np.array([corner_T[x] for x in keys.ravel().tolist()]).reshape(ii.size, -1, 3)
-            diff = np.abs(pT[:, :, None, :] - vT[ii][:, None, :, :]).min(axis=2)  # (i, 16, 3)
-            diff[seen[ii]] = 0.0
-            dT[st + ii] = diff.max(axis=1)
-            hidden[st + ii] = True
-            frac[st + ii] = share[0]
+    if probe is None:
+        probe = _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul)
+    hidden, dT = probe[0].copy(), probe[1].copy()
+    frac[hidden] = share[0]
     # boundary rays of value-uniform leaves
     vals0 = sigf[kids[:, 0], 0]
     allv = sigf[kids].reshape(m, -1)
@@ -1461,7 +1519,8 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
 
 def _correct(ray_l, cells, kids, gx, gw):
     """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
-    children ``kids`` (m, 4), from the per-ray data stored by ``evaluate``."""
+    children ``kids`` (m, 4), from the per-ray data stored by ``evaluate`` (``ray_l``: per
+    evaluation, a tuple of its cells' arrays)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
     def gather(idx, j):
@@ -1485,8 +1544,9 @@ def _correct(ray_l, cells, kids, gx, gw):
     ra, rb, T, sig, nc, w, fs = parts
     rect = np.ascontiguousarray(gather(cells, 7))
     npar = ray_l[0][0].shape[1]
-    return _singular_corrections(ra, rb, T, sig.astype(np.int64), nc.astype(np.int64),
-                                 fs.astype(np.int64), w, rect, npar, gx, gw,
+    return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
+                                 nc.astype(np.int64, copy=False),
+                                 fs.astype(np.int64, copy=False), w, rect, npar, gx, gw,
                                  tolerances.MASSPROPS_MODEL_DET_MIN)
 
 
