@@ -35,7 +35,8 @@ from solidray.kernel._chip import (  # noqa: E402
 from solidray.kernel._lanes import lane_workspace, search_pairs  # noqa: E402
 from solidray.kernel._simd import (  # noqa: E402
     CODE_ROWS, LANES, LP_ACC, LP_BOX, LP_INV, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS, LS_PAIR,
-    LS_ROWS, advance, quadrant_tests as lane_tests, split_extents, take_quadrants)
+    LS_ROWS, advance, quadrant_tests as lane_tests, quadrant_tests_ray as lane_tests_ray,
+    split_extents, take_quadrants)
 
 from _baseline import baseline_rays  # noqa: E402
 
@@ -410,7 +411,8 @@ def prof_push(gpool, stack_q, n):
 
 @njit(**JIT)
 def prof_lanes(n):
-    """n steps of the eight-lane SIMD pieces on one realistic lane set (hot in L1)."""
+    """n steps of the eight-lane SIMD pieces on one realistic lane set (hot in L1), rays in
+    the ray frame (inv = (0, 0, 1): the tests all_hits runs by default)."""
     rng_q = np.empty((48, LANES), np.int32)
     for y in range(48):
         for lane in range(LANES):
@@ -436,7 +438,7 @@ def prof_lanes(n):
     acc = 0
     for k in range(n):
         split_extents(qv, gv, kb)
-        lane_tests(kb, lp, 1e-15, 2.0 ** G_BITS, bv, tv, code)
+        lane_tests_ray(kb, lp, 1e-15, 2.0 ** G_BITS, bv, tv, code)
         advance(code, ls, lp, sel, 100, 3.0, True)
         take_quadrants(gv, sel, qv, bv, lp)
         acc += code[0, k % LANES]
@@ -454,11 +456,13 @@ def simd_instructions():
     for dt in (np.int32, np.int64):
         split = njit(lambda q, g, k: split_extents(q, g, k))
         tests = njit(lambda k, lp, w, s, b, t, c: lane_tests(k, lp, w, s, b, t, c))
+        tests_ray = njit(lambda k, lp, w, s, b, t, c: lane_tests_ray(k, lp, w, s, b, t, c))
         split(np.zeros((48, LANES), dt), np.zeros((147, LANES), dt), np.zeros((24, LANES), dt))
-        tests(np.zeros((24, LANES), dt), np.zeros((LP_ROWS, LANES)), 1e-15, 128.0,
+        for f in (tests, tests_ray):
+            f(np.zeros((24, LANES), dt), np.zeros((LP_ROWS, LANES)), 1e-15, 128.0,
               np.zeros((24, LANES)), np.zeros((8, LANES)), np.zeros((CODE_ROWS, LANES), np.int64))
         counts = []
-        for f in (split, tests):
+        for f in (split, tests, tests_ray):
             asm = f.inspect_asm(f.signatures[0])
             counts.append(sum(1 for line in asm.splitlines()
                               if line.strip() and not line.strip().startswith((".", "#"))
@@ -687,7 +691,7 @@ def main(argv=None):
     fixed = med[1] / st1["n"] * st["hit"] / st["subs"]
     print("| piece | ns per subdivision | share |")
     print("|---|---:|---:|")
-    print(f"| SIMD: `split_extents` + `quadrant_tests` + `advance` + `take_quadrants`, "
+    print(f"| SIMD: `split_extents` + `quadrant_tests_ray` + `advance` + `take_quadrants`, "
           f"8 lanes, hot loop | {simd * 1e9:.1f} | {simd / per_sub:.0%} |")
     print(f"| per-pair fixed cost (a D=1 run: frame, prescale, root box, results) | "
           f"{fixed * 1e9:.1f} | {fixed / per_sub:.0%} |")
@@ -698,7 +702,8 @@ def main(argv=None):
     ins = simd_instructions()
     print("\nInstructions per eight-lane step (compiled assembly): "
           + "; ".join(f"{k} lanes ({'31' if k == 'int32' else '48'}-bit datapath): split_extents "
-                      f"{v[0]}, quadrant_tests {v[1]}" for k, v in ins.items()) + ".")
+                      f"{v[0]}, quadrant_tests {v[1]} (world frame) / {v[2]} (ray frame)"
+                      for k, v in ins.items()) + ".")
     print(f"\ntotal benchmark wall time {time.perf_counter() - t_start:.0f} s")
 
 

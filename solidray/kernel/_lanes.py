@@ -25,7 +25,8 @@ from ._chip import (CALL, JIT, corner_cross, grown, inverse_direction, pad_table
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
                     LS_DEPTH, LS_IU, LS_IV, LS_PAIR, LS_ROWS, LS_SUBS, advance,
-                    lowest_lane, quadrant_tests, split_extents, take_quadrants)
+                    lowest_lane, quadrant_tests, quadrant_tests_ray, split_extents,
+                    take_quadrants)
 
 # Per-pair parameters the results need, columns of the (n_pairs, _NP) float table (what the
 # tests need is in the lane's rows of ``lp``)
@@ -292,7 +293,11 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         # Split all eight current subpatches, test their quadrants, and move the lanes on
         # the common path one level down, at once
         split_extents(qv, gv, kb)
-        quadrant_tests(kb, lp, widen, step, bv, tv, code)
+        if world_frame:
+            quadrant_tests(kb, lp, widen, step, bv, tv, code)
+        else:
+            # every ray along the chip's third axis (_chip.ray_in_chip)
+            quadrant_tests_ray(kb, lp, widen, step, bv, tv, code)
         slow = advance(code, ls, lp, sel, max_depth - 1, pad_step, fast_ok)
         idle = slow  # slow lanes that will pop or take a new pair
         todo = slow

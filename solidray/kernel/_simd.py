@@ -226,18 +226,9 @@ def take_quadrants(typingctx, g, sel, q, boxes, lp):
     return sig, codegen
 
 
-@intrinsic
-def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
-    """Slab tests of eight rays against the padded boxes of their four quadrants each.
-
-    ``quadrant_tests(kb, lp, widen, step, boxes, tt, code)`` is :func:`_chip.quadrant_tests`
-    and the termination test of :func:`_chip.search` (``step``: one L-bit step, ``2**G``
-    grid units), lane for lane, with the same floating-point
-    operations in the same order (numba's ``max(a, b)`` is ``b if b > a else a``), so that a
-    hit's box and t-interval are the same bits.  It evaluates every axis of every quadrant
-    (the scalar code stops at a quadrant's first missed axis); missed quadrants' boxes and
-    t are left unspecified.
-    """
+def _quadrant_tests(kb, lp, widen, step, boxes, tt, code, ray_frame):
+    """The typing and codegen of :func:`quadrant_tests` (``ray_frame`` False) and
+    :func:`quadrant_tests_ray` (True)."""
     _check_rows(kb)
     for name, arr in (("lp", lp), ("boxes", boxes), ("tt", tt)):
         _check(name, arr, types.float64)
@@ -283,7 +274,10 @@ def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
 
         o = [pa.load(LP_OM + c) for c in range(3)]
         inv = [pa.load(LP_INV + c) for c in range(3)]
-        flat = [builder.fcmp_ordered("==", inv[c], fconst(0.0)) for c in range(3)]
+        # In the ray frame the direction is (0, 0, 1) exactly (_chip.ray_in_chip), so
+        # inv = (0, 0, 1): axes 0 and 1 are flat and axis 2 is not, known here
+        flat = ([True, True, False] if ray_frame else
+                [builder.fcmp_ordered("==", inv[c], fconst(0.0)) for c in range(3)])
         pad_lo = pa.load(LP_PADLO)
         pad_hi = pa.load(LP_PADHI)
         # A result below the accuracy, or whose control points span under one L-bit step
@@ -312,19 +306,36 @@ def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
                 fhi = fmin(builder.fadd(hi, pad_hi), phi[c])
                 ba.store(6 * k + 2 * c, flo)
                 ba.store(6 * k + 2 * c + 1, fhi)
-                # An axis across the ray: an exact interval check on the origin
-                out = builder.or_(builder.fcmp_ordered("<", o[c], flo),
-                                  builder.fcmp_ordered(">", o[c], fhi))
-                inside = builder.and_(inside, builder.or_(builder.not_(flat[c]), builder.not_(out)))
-                # Any other axis: the slab, widened by 2 gamma_3 (see _chip.slab)
-                sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
-                sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
-                lo_t = fmin(sa, sb)
-                hi_t = fmax(sa, sb)
-                lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
-                hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
-                t0 = builder.select(flat[c], t0, fmax(t0, lo_t))
-                t1 = builder.select(flat[c], t1, fmin(t1, hi_t))
+                if ray_frame:
+                    # The same operations, less those whose result the known flags
+                    # discard: a flat axis only checks the origin, the other only the slab
+                    if flat[c]:
+                        out = builder.or_(builder.fcmp_ordered("<", o[c], flo),
+                                          builder.fcmp_ordered(">", o[c], fhi))
+                        inside = builder.and_(inside, builder.not_(out))
+                    else:
+                        sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
+                        sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
+                        lo_t = fmin(sa, sb)
+                        hi_t = fmax(sa, sb)
+                        lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
+                        hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
+                        t0 = fmax(t0, lo_t)
+                        t1 = fmin(t1, hi_t)
+                else:
+                    # An axis across the ray: an exact interval check on the origin
+                    out = builder.or_(builder.fcmp_ordered("<", o[c], flo),
+                                      builder.fcmp_ordered(">", o[c], fhi))
+                    inside = builder.and_(inside, builder.or_(builder.not_(flat[c]), builder.not_(out)))
+                    # Any other axis: the slab, widened by 2 gamma_3 (see _chip.slab)
+                    sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
+                    sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
+                    lo_t = fmin(sa, sb)
+                    hi_t = fmax(sa, sb)
+                    lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
+                    hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
+                    t0 = builder.select(flat[c], t0, fmax(t0, lo_t))
+                    t1 = builder.select(flat[c], t1, fmin(t1, hi_t))
                 below = builder.fcmp_ordered("<", builder.fsub(fhi, flo), acc)
                 small = builder.and_(small, below)
             ta.store(2 * k, t0)
@@ -342,6 +353,31 @@ def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
         return context.get_dummy_value()
 
     return sig, codegen
+
+
+@intrinsic
+def quadrant_tests(typingctx, kb, lp, widen, step, boxes, tt, code):
+    """Slab tests of eight rays against the padded boxes of their four quadrants each.
+
+    ``quadrant_tests(kb, lp, widen, step, boxes, tt, code)`` is :func:`_chip.quadrant_tests`
+    and the termination test of :func:`_chip.search` (``step``: one L-bit step, ``2**G``
+    grid units), lane for lane, with the same floating-point
+    operations in the same order (numba's ``max(a, b)`` is ``b if b > a else a``), so that a
+    hit's box and t-interval are the same bits.  It evaluates every axis of every quadrant
+    (the scalar code stops at a quadrant's first missed axis); missed quadrants' boxes and
+    t are left unspecified.
+    """
+    return _quadrant_tests(kb, lp, widen, step, boxes, tt, code, False)
+
+
+@intrinsic
+def quadrant_tests_ray(typingctx, kb, lp, widen, step, boxes, tt, code):
+    """:func:`quadrant_tests` for lanes whose rays are in the ray frame: every active lane's
+    ``inv`` is (0, 0, 1) (the ray along the third axis, :func:`_chip.ray_in_chip`), so axes
+    0 and 1 only check the origin and axis 2 only runs the slab.  The same bits as
+    :func:`quadrant_tests` on such lanes, with about a third fewer instructions; an idle
+    lane's output is unspecified."""
+    return _quadrant_tests(kb, lp, widen, step, boxes, tt, code, True)
 
 
 @intrinsic
