@@ -1020,15 +1020,21 @@ def _hidden_share(gx):
     return float(max(edge, between)), float(gaps.max())
 
 
+#: Most cells a store reserves up front (about 0.2 GB of address space over all stores).
+_ROWS_CAP = 300_000
+
+
 class _Rows:
     """Rows appended block by block, read as one array: a buffer that doubles when full,
     so that reading after every append costs no copy of what came before (a list joined
     by np.concatenate each round would).  ``rows`` is a view, valid until the next
-    append."""
+    append.  ``capacity``: rows to reserve at the first append (np.empty reserves
+    address space; pages are only touched when written)."""
 
-    def __init__(self):
+    def __init__(self, capacity=16):
         self._buf = None
         self._n = 0
+        self._cap = int(capacity)
 
     def __len__(self):
         return self._n
@@ -1037,7 +1043,7 @@ class _Rows:
         block = np.asarray(block)
         k = block.shape[0]
         if self._buf is None:
-            self._buf = np.empty((max(2 * k, 16),) + block.shape[1:], block.dtype)
+            self._buf = np.empty((max(2 * k, self._cap),) + block.shape[1:], block.dtype)
         elif self._n + k > self._buf.shape[0]:
             grown = np.empty((max(2 * self._buf.shape[0], self._n + k),) + self._buf.shape[1:],
                              self._buf.dtype)
@@ -1110,12 +1116,15 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     tmax = max(abs(frame.t_hi), abs(frame.t_lo))
 
     # Cell store
-    lvl_l, ci_l, cj_l = _Rows(), _Rows(), _Rows()
-    sigf_l, csig_l, Tf_l = _Rows(), _Rows(), _Rows()  # per cell: its rays' signatures (k, n*n), corners' (k, 4)
+    # Cell store, sized for the ray budget (a cell casts n*n rays), up to a cap
+    cap = min(max_rays // (n * n) + 4 * nx * ny, _ROWS_CAP)
+    lvl_l, ci_l, cj_l = _Rows(cap), _Rows(cap), _Rows(cap)
+    # per cell: its rays' signatures (k, n*n), corners' (k, 4), ray sums (k, n*n, 3)
+    sigf_l, csig_l, Tf_l = _Rows(cap), _Rows(cap), _Rows(cap)
     ray_l = []      # per evaluation: a, b, T, sig, ncross, weights, faces (k, n*n, ...), rect (k, 4)
     use_model = [bool(singular)]
     gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
-    Q_l, B_l, uni_l, sig_l = _Rows(), _Rows(), _Rows(), _Rows()
+    Q_l, B_l, uni_l, sig_l = _Rows(cap), _Rows(cap), _Rows(cap), _Rows(cap)
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
               "hidden": 0}
 
