@@ -26,7 +26,10 @@ JIT = dict(cache=True, nogil=True, error_model="numpy")
 #: inlined function's array arguments become new references, whose counting numba cannot
 #: prune across the callee's loops and branches, and in the per-pair setup that was ~58
 #: NRT_incref/decref pairs per pair (counted with gdb on 500 pairs), about half the time
-#: of a shallow search; a call passes its arrays borrowed.
+#: of a shallow search.  A call from a function that has numba's runtime still increfs and
+#: decrefs every array argument around the call (seen in the LLVM IR: 25 pairs around each
+#: per-pair call in the lanes' loop), so the hot loops themselves run without it
+#: (``_lanes._steps``), and their calls count nothing.
 INLINE = dict(JIT, inline="always")
 #: Per-pair pieces that allocate nothing also leave numba's runtime out (no reference
 #: counting at all for their array arguments).

@@ -163,6 +163,152 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
     return next_pair
 
 
+@njit(**CALL)
+def _steps(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
+           accuracy, max_results, stages, depth_pad, store, widen, step, pad_step, fast_ok,
+           qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls, counts, overflow,
+           pf, res_i, res_f, q, p, m, o, d, inv, om, root, frame, nrm, pair_slot, c_q, c_m,
+           c_f, c_s, shared, next_pair, active, n_res):
+    """The main loop of :func:`search_pairs`, from its state (the arrays, ``next_pair``,
+    ``active``, ``n_res``; ``active`` -1 on the first call: load a pair into every lane
+    first), until every lane is idle or the result tables ``res_i, res_f`` could not take
+    another step's results (at most 4 per lane); returns ``(next_pair, active, n_res)``.
+
+    Without numba's runtime (``CALL``): a call from a function that has it passes every
+    array argument as a new reference, and the per-pair call of :func:`_take_pair` (25
+    arrays) then cost 50 atomic reference counts per pair; here none.
+    """
+    W = LANES
+    u = 2.0 ** -53
+    if active < 0:
+        # The first call: a pair into every lane
+        active = 0
+        for lane in range(W):
+            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
+                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
+                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
+            if ls[LS_PAIR, lane] >= 0:
+                active += 1
+    cap = res_i.shape[0]
+    while active > 0:
+        if n_res + 4 * W > cap:
+            break  # the caller grows the result tables and calls again
+        # Split all eight current subpatches, test their quadrants, and move the lanes on
+        # the common path one level down, at once
+        split_extents(qv, gv, kb)
+        if world_frame:
+            quadrant_tests(kb, lp, widen, step, bv, tv, code)
+        else:
+            # every ray along the chip's third axis (_chip.ray_in_chip)
+            quadrant_tests_ray(kb, lp, widen, step, bv, tv, code)
+        slow = advance(code, ls, lp, sel, max_depth - 1, pad_step, fast_ok)
+        idle = slow  # slow lanes that will pop or take a new pair
+        todo = slow
+        while todo != 0:
+            lane = lowest_lane(todo)
+            todo &= todo - 1
+            x = ls[LS_PAIR, lane]
+            cd = ls[LS_DEPTH, lane] + 1
+            iu = ls[LS_IU, lane]
+            iv = ls[LS_IV, lane]
+            nk = code[CODE_DESCEND, lane]
+            if code[CODE_RESULTS, lane] > 0:
+                for k in range(4):
+                    if code[k, lane] != 2:
+                        continue
+                    # A result: world t rounded outwards, normal from the corners
+                    counts[x, 2] += 1
+                    if counts[x, 2] > max_results:
+                        overflow[x] = True
+                        break
+                    a = k // 2
+                    b = k % 2
+                    unit = pf[x, _UNIT]
+                    sa = pf[x, _TENTRY] + tv[2 * k, lane]
+                    sb = pf[x, _TENTRY] + tv[2 * k + 1, lane]
+                    _lane_normal(gv, lane, a, b, pf, x, nrm)
+                    res_i[n_res, 0] = x
+                    res_i[n_res, 1] = 2 * iu + a
+                    res_i[n_res, 2] = 2 * iv + b
+                    res_i[n_res, 3] = cd
+                    res_f[n_res, 0] = (sa - abs(sa) * 2.0 * u) / unit
+                    res_f[n_res, 1] = (sb + abs(sb) * 2.0 * u) / unit
+                    res_f[n_res, 2] = nrm[0]
+                    res_f[n_res, 3] = nrm[1]
+                    res_f[n_res, 4] = nrm[2]
+                    n_res += 1
+                if overflow[x]:
+                    nk = 0
+                    st_n[lane] = 0
+            if nk == 0:
+                continue  # pops, or takes a new pair, once the others have moved on
+            # Go on with the first quadrant (take_quadrants loads it); push the others
+            k0 = code[CODE_FIRST, lane]
+            trunc = store[cd]
+            for k in range(k0 + 1, 4):
+                if code[k, lane] != 1:
+                    continue
+                a = k // 2
+                b = k % 2
+                s = st_n[lane]
+                for y in range(48):
+                    v = gv[_QUAD_ROWS[k, y], lane]
+                    if trunc:
+                        # A stage boundary: stored back in L bits
+                        v = (v >> guard) << guard
+                    st_q[lane, s, y] = v
+                for z in range(6):
+                    st_b[lane, s, z] = bv[6 * k + z, lane]
+                st_m[lane, s, 0] = cd
+                st_m[lane, s, 1] = 2 * iu + a
+                st_m[lane, s, 2] = 2 * iv + b
+                st_n[lane] = s + 1
+            idle &= ~(np.int64(1) << lane)
+            sel[lane] = k0
+            ls[LS_DEPTH, lane] = cd
+            ls[LS_IU, lane] = 2 * iu + k0 // 2
+            ls[LS_IV, lane] = 2 * iv + k0 % 2
+            lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(cd + 1, max_depth)]
+            lp[LP_LEAF, lane] = 1.0 if cd + 1 >= max_depth else 0.0
+        # Lanes going on with a quadrant load it, all at once
+        take_quadrants(gv, sel, qv, bv, lp)
+        while idle != 0:
+            lane = lowest_lane(idle)
+            idle &= idle - 1
+            if st_n[lane] > 0:
+                # Pop
+                s = st_n[lane] - 1
+                st_n[lane] = s
+                for y in range(48):
+                    qv[y, lane] = st_q[lane, s, y]
+                for c in range(3):
+                    ls[LS_DEPTH + c, lane] = st_m[lane, s, c]
+                    lp[LP_BOX + c, lane] = st_b[lane, s, 2 * c]
+                    lp[LP_BOX + 3 + c, lane] = st_b[lane, s, 2 * c + 1]
+                dn = st_m[lane, s, 0] + 1
+                lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(dn, max_depth)]
+                lp[LP_LEAF, lane] = 1.0 if dn >= max_depth else 0.0
+                continue
+            # This pair is done: count its subdivisions, take the next pair
+            x = ls[LS_PAIR, lane]
+            counts[x, 0] += 4 * ls[LS_SUBS, lane]
+            counts[x, 1] += ls[LS_SUBS, lane]
+            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
+                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
+                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
+                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
+            if ls[LS_PAIR, lane] < 0:
+                active -= 1
+        if stages > 1:
+            for lane in range(W):
+                if sel[lane] >= 0 and store[ls[LS_DEPTH, lane]]:
+                    for y in range(48):
+                        qv[y, lane] = (qv[y, lane] >> guard) << guard
+
+    return next_pair, active, n_res
+
+
 def lane_workspace(config):
     """The integer arrays of :func:`search_pairs` for a :class:`KernelConfig`: the lanes'
     control points ``qv (48, 8)``, split grids ``gv (147, 8)``, extents ``kb (24, 8)`` and
@@ -280,131 +426,19 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     c_s = np.zeros((n_cache, 3))
 
     next_pair = 0
-    active = 0
-    for lane in range(W):
-        next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                               world_frame, bits, guard, accuracy, depth_pad, max_depth, widen,
-                               q, p, m, o, d, inv, om, root, frame, pf, counts, qv, ls, lp,
-                               shared, pair_slot, c_q, c_m, c_f, c_s)
-        if ls[LS_PAIR, lane] >= 0:
-            active += 1
-
-    while active > 0:
-        # Split all eight current subpatches, test their quadrants, and move the lanes on
-        # the common path one level down, at once
-        split_extents(qv, gv, kb)
-        if world_frame:
-            quadrant_tests(kb, lp, widen, step, bv, tv, code)
-        else:
-            # every ray along the chip's third axis (_chip.ray_in_chip)
-            quadrant_tests_ray(kb, lp, widen, step, bv, tv, code)
-        slow = advance(code, ls, lp, sel, max_depth - 1, pad_step, fast_ok)
-        idle = slow  # slow lanes that will pop or take a new pair
-        todo = slow
-        while todo != 0:
-            lane = lowest_lane(todo)
-            todo &= todo - 1
-            x = ls[LS_PAIR, lane]
-            cd = ls[LS_DEPTH, lane] + 1
-            iu = ls[LS_IU, lane]
-            iv = ls[LS_IV, lane]
-            nk = code[CODE_DESCEND, lane]
-            if code[CODE_RESULTS, lane] > 0:
-                for k in range(4):
-                    if code[k, lane] != 2:
-                        continue
-                    # A result: world t rounded outwards, normal from the corners
-                    counts[x, 2] += 1
-                    if counts[x, 2] > max_results:
-                        overflow[x] = True
-                        break
-                    if n_res >= cap:
-                        cap *= 2
-                        res_i = grown(res_i, n_res, cap)
-                        res_f = grown(res_f, n_res, cap)
-                    a = k // 2
-                    b = k % 2
-                    unit = pf[x, _UNIT]
-                    sa = pf[x, _TENTRY] + tv[2 * k, lane]
-                    sb = pf[x, _TENTRY] + tv[2 * k + 1, lane]
-                    _lane_normal(gv, lane, a, b, pf, x, nrm)
-                    res_i[n_res, 0] = x
-                    res_i[n_res, 1] = 2 * iu + a
-                    res_i[n_res, 2] = 2 * iv + b
-                    res_i[n_res, 3] = cd
-                    res_f[n_res, 0] = (sa - abs(sa) * 2.0 * u) / unit
-                    res_f[n_res, 1] = (sb + abs(sb) * 2.0 * u) / unit
-                    res_f[n_res, 2] = nrm[0]
-                    res_f[n_res, 3] = nrm[1]
-                    res_f[n_res, 4] = nrm[2]
-                    n_res += 1
-                if overflow[x]:
-                    nk = 0
-                    st_n[lane] = 0
-            if nk == 0:
-                continue  # pops, or takes a new pair, once the others have moved on
-            # Go on with the first quadrant (take_quadrants loads it); push the others
-            k0 = code[CODE_FIRST, lane]
-            trunc = store[cd]
-            for k in range(k0 + 1, 4):
-                if code[k, lane] != 1:
-                    continue
-                a = k // 2
-                b = k % 2
-                s = st_n[lane]
-                for y in range(48):
-                    v = gv[_QUAD_ROWS[k, y], lane]
-                    if trunc:
-                        # A stage boundary: stored back in L bits
-                        v = (v >> guard) << guard
-                    st_q[lane, s, y] = v
-                for z in range(6):
-                    st_b[lane, s, z] = bv[6 * k + z, lane]
-                st_m[lane, s, 0] = cd
-                st_m[lane, s, 1] = 2 * iu + a
-                st_m[lane, s, 2] = 2 * iv + b
-                st_n[lane] = s + 1
-            idle &= ~(np.int64(1) << lane)
-            sel[lane] = k0
-            ls[LS_DEPTH, lane] = cd
-            ls[LS_IU, lane] = 2 * iu + k0 // 2
-            ls[LS_IV, lane] = 2 * iv + k0 % 2
-            lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(cd + 1, max_depth)]
-            lp[LP_LEAF, lane] = 1.0 if cd + 1 >= max_depth else 0.0
-        # Lanes going on with a quadrant load it, all at once
-        take_quadrants(gv, sel, qv, bv, lp)
-        while idle != 0:
-            lane = lowest_lane(idle)
-            idle &= idle - 1
-            if st_n[lane] > 0:
-                # Pop
-                s = st_n[lane] - 1
-                st_n[lane] = s
-                for y in range(48):
-                    qv[y, lane] = st_q[lane, s, y]
-                for c in range(3):
-                    ls[LS_DEPTH + c, lane] = st_m[lane, s, c]
-                    lp[LP_BOX + c, lane] = st_b[lane, s, 2 * c]
-                    lp[LP_BOX + 3 + c, lane] = st_b[lane, s, 2 * c + 1]
-                dn = st_m[lane, s, 0] + 1
-                lp[LP_PADHI, lane] = lp[LP_PADLO, lane] + depth_pad[min(dn, max_depth)]
-                lp[LP_LEAF, lane] = 1.0 if dn >= max_depth else 0.0
-                continue
-            # This pair is done: count its subdivisions, take the next pair
-            x = ls[LS_PAIR, lane]
-            counts[x, 0] += 4 * ls[LS_SUBS, lane]
-            counts[x, 1] += ls[LS_SUBS, lane]
-            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
-                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
-                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
-            if ls[LS_PAIR, lane] < 0:
-                active -= 1
-        if stages > 1:
-            for lane in range(W):
-                if sel[lane] >= 0 and store[ls[LS_DEPTH, lane]]:
-                    for y in range(48):
-                        qv[y, lane] = (qv[y, lane] >> guard) << guard
+    active = -1     # _steps first loads a pair into every lane
+    while True:
+        next_pair, active, n_res = _steps(
+            cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
+            accuracy, max_results, stages, depth_pad, store, widen, step, pad_step, fast_ok,
+            qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls, counts, overflow,
+            pf, res_i, res_f, q, p, m, o, d, inv, om, root, frame, nrm, pair_slot, c_q, c_m,
+            c_f, c_s, shared, next_pair, active, n_res)
+        if active == 0:
+            break
+        cap *= 2
+        res_i = grown(res_i, n_res, cap)
+        res_f = grown(res_f, n_res, cap)
 
     # Drop what abandoned pairs reported before they overflowed
     keep = 0
