@@ -238,11 +238,11 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  It is a ray
 #: count, not a time, so that the result does not depend on the machine.  At the default
-#: tolerance 1e-6 (``python bench/massprops.py --max-rays N``, session 9, 2-core machine):
-#: with 300,000 only the cone converged and plate_many_holes missed the volume target
-#: (2.3e-6); with 1,000,000, 10 of the 16 models converge (0.23-0.84M rays, 0.9-4.1 s),
-#: every model meets the accuracy targets, and the six that stop at the budget take 3.9-5.8 s
-#: (loft 13.6 s: its rays near the silhouettes graze large B-spline patches).
+#: tolerance 1e-6 (``python bench/massprops.py``, session 9, 2-core machine): with 300,000
+#: only the cone converged and plate_many_holes missed the volume target (2.3e-6); with
+#: 1,000,000, 10 of the 16 models converge (0.23-0.84M rays, 0.8-3.4 s), every model meets
+#: the accuracy targets, and the six that stop at the budget take 3.4-5.0 s (loft 11.9 s:
+#: its rays near the silhouettes graze large B-spline patches).
 MASSPROPS_MAX_RAYS = 1_000_000
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
