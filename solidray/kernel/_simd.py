@@ -291,6 +291,22 @@ def _quadrant_tests(kb, lp, widen, step, boxes, tt, code, ray_frame):
         def iconst(x):
             return ir.Constant(_VEC, [x] * LANES)
 
+        def outside(c, flo, fhi):
+            # the origin off the box's interval on axis c
+            return builder.or_(builder.fcmp_ordered("<", o[c], flo),
+                               builder.fcmp_ordered(">", o[c], fhi))
+
+        def slab(c, flo, fhi):
+            # the ray's t-interval in the box's slab on axis c, widened by 2 gamma_3 (see
+            # _chip.slab)
+            sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
+            sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
+            lo_t = fmin(sa, sb)
+            hi_t = fmax(sa, sb)
+            lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
+            hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
+            return lo_t, hi_t
+
         first = iconst(-1)
         n_desc = iconst(0)
         n_res = iconst(0)
@@ -310,30 +326,17 @@ def _quadrant_tests(kb, lp, widen, step, boxes, tt, code, ray_frame):
                     # The same operations, less those whose result the known flags
                     # discard: a flat axis only checks the origin, the other only the slab
                     if flat[c]:
-                        out = builder.or_(builder.fcmp_ordered("<", o[c], flo),
-                                          builder.fcmp_ordered(">", o[c], fhi))
-                        inside = builder.and_(inside, builder.not_(out))
+                        inside = builder.and_(inside, builder.not_(outside(c, flo, fhi)))
                     else:
-                        sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
-                        sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
-                        lo_t = fmin(sa, sb)
-                        hi_t = fmax(sa, sb)
-                        lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
-                        hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
+                        lo_t, hi_t = slab(c, flo, fhi)
                         t0 = fmax(t0, lo_t)
                         t1 = fmin(t1, hi_t)
                 else:
                     # An axis across the ray: an exact interval check on the origin
-                    out = builder.or_(builder.fcmp_ordered("<", o[c], flo),
-                                      builder.fcmp_ordered(">", o[c], fhi))
-                    inside = builder.and_(inside, builder.or_(builder.not_(flat[c]), builder.not_(out)))
-                    # Any other axis: the slab, widened by 2 gamma_3 (see _chip.slab)
-                    sa = builder.fmul(builder.fsub(flo, o[c]), inv[c])
-                    sb = builder.fmul(builder.fsub(fhi, o[c]), inv[c])
-                    lo_t = fmin(sa, sb)
-                    hi_t = fmax(sa, sb)
-                    lo_t = builder.fsub(lo_t, builder.fmul(builder.call(fabs, [lo_t]), splat))
-                    hi_t = builder.fadd(hi_t, builder.fmul(builder.call(fabs, [hi_t]), splat))
+                    inside = builder.and_(inside, builder.or_(builder.not_(flat[c]),
+                                                              builder.not_(outside(c, flo, fhi))))
+                    # Any other axis: the slab
+                    lo_t, hi_t = slab(c, flo, fhi)
                     t0 = builder.select(flat[c], t0, fmax(t0, lo_t))
                     t1 = builder.select(flat[c], t1, fmin(t1, hi_t))
                 below = builder.fcmp_ordered("<", builder.fsub(fhi, flo), acc)
