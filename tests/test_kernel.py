@@ -494,6 +494,21 @@ def test_lane_search_is_the_chips_search_bit_for_bit(cfg):
 
 
 @pytest.mark.parametrize("frame", ["ray", "world"])
+def test_lane_result_tables_regrow_mid_search_with_the_same_bits(frame):
+    """Rays lying in a planar patch at depth 9 give ~2**9 results each, far past the lanes'
+    first result tables (4 rows per pair): the loop returns to grow them and resumes, and
+    every result and counter is still the chip's per-pair search, bit for bit."""
+    P = np.stack([flat_patch([0, 0, 0], [1, 0, 0], [0, 1, 0]),
+                  bulged_patch(np.random.default_rng(3), bulge=0.4)])
+    o = np.array([[-0.5, 0.3, 0.0], [-0.5, 0.7, 0.0], [0.4, 0.6, 3.0], [1.5, 0.45, 0.0]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.1, -0.05, -1.0], [-1.0, 0.0, 0.0]])
+    cfg = KernelConfig(frame=frame, max_depth=9)
+    h = all_hits(P, o, d, cfg, threads=1)
+    assert np.bincount(h.ray).max() > 4 * 8      # a step's worth of rows, many times over
+    _assert_is_the_chips_search(h, P, o, d, cfg, 1000)
+
+
+@pytest.mark.parametrize("frame", ["ray", "world"])
 def test_shared_direction_prescales_each_patch_once_with_the_same_bits(frame):
     """Parallel rays (a mass-properties grid) take each patch's prescale from a per-call
     cache (the prescale depends on the patch and the direction only): the results and
