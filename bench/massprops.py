@@ -4,6 +4,7 @@
                               [--threads T] [--fit REL] [MODEL ...]
     python bench/massprops.py --depths [--tolerance 1e-6] [--max-rays 60000] [MODEL ...]
     python bench/massprops.py --flatten-ab 3 [--tolerance 1e-6] [MODEL ...]
+    python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -18,6 +19,15 @@ seconds; 'fit V' and 'fit I' are the fit term's volume and inertia estimates as 
 the tolerance.  ``--flatten-ab ROUNDS`` times every model with and without the import's
 splitting of bowed patches (``cad_import.FLATTEN_SAG_FRACTION``), in turns.  ``--tolerances`` runs each model
 at several tolerances (error against rays and seconds).
+
+``--estimate-parts`` splits each model's final inertia estimate (first solid, the
+quadrature term) by leaf: leaves charged for hidden structure, leaves with a kink or fold
+model, other leaves whose rays do not all agree (no model fits), and uniform leaves; each
+part as a share of the quadrature estimate, propagated like the reported one.  For every
+part but the modelled one (whose values are more exact than a plain rule across a kink or
+fold) it also integrates up to 200 of its leaves again with a 40 x 40 Gauss rule and gives
+the estimate over the actual error of their values (volume moment), summed and as the
+median per leaf: how pessimistic each part is.
 
 ``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
 of a full-depth (D = 21) run per model, casts those rays again with each shallow depth D
@@ -146,6 +156,61 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
                       f"{int((dT > 1e-9).sum()):6d}", flush=True)
 
 
+def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
+    """The ``--estimate-parts`` table (see the module's docstring)."""
+    print(f"tolerance {tol:g}; shares of the quadrature's inertia estimate by leaf kind; "
+          f"est/act: estimate over actual error of the leaves' volume values against a "
+          f"{fine}x{fine} Gauss rule per leaf ({sample} leaves at most), summed and median")
+    print(f"{'model':18s} {'rays':>8s} {'I est':>8s} {'kind':17s} {'leaves':>6s} "
+          f"{'share':>6s} {'est/act':>8s} {'median':>8s}")
+    gx, gw = _mp._gauss(fine)
+    px, py = np.repeat(gx, fine), np.tile(gx, fine)
+    pw = np.repeat(gw, fine) * np.tile(gw, fine)
+    rng = np.random.default_rng(0)
+    for name in names:
+        parts = _mp._prepare(ROOT / "models" / REF["models"][name]["file"], None, tol)[0]
+        _, src, ps, fit_of = parts[0]
+        frame = _mp.ray_frame(ps.control_points)
+        cfg = _mp.kernel_config(tol)
+        cast = _mp._make_caster(_mp._Solid1(src, ps, frame, build_bvh(
+            ps.control_points, direction=frame.axes[2])), cfg, True, threads,
+            _mp.repair_config(cfg))
+        q = _mp.integrate_rays(cast, frame, tol, max_rays=max_rays,
+                               fixed_errors=_mp._face_fit_bounds(ps, fit_of, frame))
+        imax = _mp._moment_scales(q.moments, frame, False)[4]
+
+        def inertia(dm):
+            return _mp.moments_to_properties(q.moments, frame, 1.0, dm)["inertia_err"] / imax
+
+        total = inertia(q.errors["quadrature"])
+        lv, ci, cj, nx, ny = q.leaves
+        span = frame.hi - frame.lo
+        ha, hb = span[0] / (nx * 2.0 ** lv), span[1] / (ny * 2.0 ** lv)
+        a0, b0 = frame.lo[0] + ci * ha, frame.lo[1] + cj * hb
+        uni, kind, hid = q.leaf_uniform, q.leaf_model, q.leaf_hidden
+        kinds = (("hidden structure", hid), ("kink/fold model", ~hid & ~uni & (kind > 0)),
+                 ("no model", ~hid & ~uni & (kind == 0)), ("uniform", ~hid & uni))
+        for row, (label, sel) in enumerate(kinds):
+            idx = np.flatnonzero(sel)
+            share = inertia(q.leaf_errors[idx].sum(axis=0)) / total if idx.size else 0.0
+            summed = med = float("nan")
+            # (a modelled leaf's value is more exact than a plain 40 x 40 rule across its
+            # kink or fold: no check there)
+            if idx.size and label != "kink/fold model":
+                pick = np.sort(rng.choice(idx, min(sample, idx.size), replace=False))
+                a = (a0[pick, None] + px[None] * ha[pick, None]).ravel()
+                b = (b0[pick, None] + py[None] * hb[pick, None]).ravel()
+                w = np.outer(ha[pick] * hb[pick], pw).ravel()
+                ref = (cast(a, b).T[:, 0] * w).reshape(pick.size, -1).sum(axis=1)
+                act = np.abs(q.leaf_values[pick, 0] - ref)
+                est = q.leaf_errors[pick, 0]
+                summed = est.sum() / act.sum()
+                med = float(np.median(est / np.maximum(act, np.finfo(float).tiny)))
+            head = f"{name:18s} {q.rays:8d} {total / tol:8.3g}" if row == 0 else " " * 36
+            print(f"{head} {label:17s} {idx.size:6d} {share:6.0%} {summed:8.3g} {med:8.3g}",
+                  flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
@@ -159,12 +224,17 @@ def main(argv=None) -> None:
     ap.add_argument("--flatten-ab", type=int, default=0, metavar="ROUNDS",
                     help="time each model with and without cad_import's splitting of bowed "
                          "patches, in turns, ROUNDS rounds, instead")
+    ap.add_argument("--estimate-parts", action="store_true",
+                    help="split each model's inertia estimate by leaf kind instead")
     args = ap.parse_args(argv)
     names = args.models or sorted(REF["models"])
     warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
     mass_properties(warm, 1e-1)   # numba cache, thread pool
     if args.depths:
         depths(names, args.tolerance, args.max_rays or 60_000, args.threads)
+        return
+    if args.estimate_parts:
+        estimate_parts(names, args.tolerance, args.max_rays, args.threads)
         return
     if args.flatten_ab:
         flatten_ab(names, args.tolerance, args.flatten_ab, args.threads, args.max_rays)

@@ -1115,7 +1115,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     # Per-ray bound for an inconsistent ray: its whole box chord, at |t| <= tmax (t about c)
     tmax = max(abs(frame.t_hi), abs(frame.t_lo))
 
-    # Cell store
     # Cell store, sized for the ray budget (a cell casts n*n rays), up to a cap
     cap = min(max_rays // (n * n) + 4 * nx * ny, _ROWS_CAP)
     lvl_l, ci_l, cj_l = _Rows(cap), _Rows(cap), _Rows(cap)
@@ -1201,9 +1200,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                           np.asarray(fs[:m]).reshape(k, n * n, -1), rect))
         return np.arange(start, start + k)
 
-    def cat(store):
-        return store.rows
-
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
@@ -1233,18 +1229,18 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     while True:
         rounds += 1
         # Test the frontier: evaluate its children
-        L = cat(lvl_l)[frontier]
-        CI = cat(ci_l)[frontier]
-        CJ = cat(cj_l)[frontier]
+        L = lvl_l.rows[frontier]
+        CI = ci_l.rows[frontier]
+        CJ = cj_l.rows[frontier]
         kl = np.repeat(L + 1, 4)
         kI = (2 * CI[:, None] + np.array([0, 0, 1, 1])[None]).ravel()
         kJ = (2 * CJ[:, None] + np.array([0, 1, 0, 1])[None]).ravel()
         kids = evaluate(kl, kI, kJ).reshape(-1, 4)
         deepest = max(deepest, int(L.max()) + 1)
-        Qall = cat(Q_l)
-        Ball = cat(B_l)
-        uni = cat(uni_l)
-        sig0 = cat(sig_l)
+        Qall = Q_l.rows
+        Ball = B_l.rows
+        uni = uni_l.rows
+        sig0 = sig_l.rows
         val = Qall[kids].sum(axis=1)
         Qf = Qall[frontier]
         model_kind = np.zeros(frontier.shape[0], np.int64)
@@ -1278,8 +1274,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         pdT = np.zeros((frontier.shape[0], 3))
         ns = np.flatnonzero(~same)
         if ns.size:
-            phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], cat(ci_l), cat(cj_l), cat(sigf_l),
-                                              cat(csig_l), cat(Tf_l), corner_T, top, kmul)
+            phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], ci_l.rows, cj_l.rows,
+                                              sigf_l.rows, csig_l.rows, Tf_l.rows, corner_T,
+                                              top, kmul)
         leaf_phid = np.concatenate([leaf_phid, phid])
         leaf_pdT = np.concatenate([leaf_pdT, pdT])
         leaf_cell = np.concatenate([leaf_cell, frontier])
@@ -1293,11 +1290,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_kind = np.concatenate([leaf_kind, model_kind])
         # Structure that no value ray sees, charged (the boundary part is recomputed every
         # round: neighbours' finer corner rays appear)
-        lv = cat(lvl_l)[leaf_cell]
+        lv = lvl_l.rows[leaf_cell]
         can = lv + 2 <= max_level
         hidden, charge = _hidden_structure(
-            leaf_cell, leaf_kids, lv, cat(ci_l), cat(cj_l), cat(sigf_l), cat(csig_l),
-            cat(Tf_l), corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share,
+            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
+            Tf_l.rows, corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share,
             probe=(leaf_phid, leaf_pdT))
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
@@ -1346,7 +1343,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
         leaf_kind = leaf_kind[keep]
         leaf_phid, leaf_pdT = leaf_phid[keep], leaf_pdT[keep]
-    Ball = cat(B_l)
+    Ball = B_l.rows
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
     parts = {"charge": (charge.sum(axis=0) if charge.shape[0] == leaf_err.shape[0]
@@ -1364,7 +1361,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     }
     errors["quadrature"] = np.maximum(errors["quadrature"], 0.0)
     lc = leaf_cell[order]
-    leaves = (cat(lvl_l)[lc], cat(ci_l)[lc], cat(cj_l)[lc], nx, ny)
+    leaves = (lvl_l.rows[lc], ci_l.rows[lc], cj_l.rows[lc], nx, ny)
     return QuadratureResult(moments, errors, counts["rays"], leaf_cell.shape[0], rounds,
                             counts["inconsistent"], counts["repaired"], converged, deepest,
                             leaves, leaf_val[order], leaf_err[order], leaf_sd[order],
@@ -1419,7 +1416,7 @@ def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul):
 
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
-                      kmul, frame, span, nx, ny, share, probe=None):
+                      kmul, frame, span, nx, ny, share, probe):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
@@ -1451,8 +1448,8 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     share : (2,) float
         Shares of a leaf's area charged when a child's corner ray, or only a boundary ray,
         sees the structure (:func:`_hidden_share`).
-    probe : ((m,) bool, (m, 3) float), optional
-        :func:`_probe_hidden` of these leaves, if already known.
+    probe : ((m,) bool, (m, 3) float)
+        :func:`_probe_hidden` of these leaves (kept from when each leaf was made).
 
     Returns
     -------
@@ -1471,8 +1468,6 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     b0 = frame.lo[1] + cj[cells] * hb
     amax = np.maximum(np.abs(a0), np.abs(a0 + ha))
     bmax = np.maximum(np.abs(b0), np.abs(b0 + hb))
-    if probe is None:
-        probe = _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul)
     hidden, dT = probe[0].copy(), probe[1].copy()
     frac[hidden] = share[0]
     # boundary rays of value-uniform leaves

@@ -382,8 +382,8 @@ def test_model_coarse_against_occt(name):
 
 
 # Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
-# `python bench/massprops.py` (2-core machine, session 9): 0.9-5.8 s per model (loft
-# 13.6 s); 10 of the 16 converge, the actual errors meet the targets on all 16 (vase and
+# `python bench/massprops.py` (2-core machine, session 9, 1c85d1e): 0.8-5.0 s per model
+# (loft 11.9 s); 10 of the 16 converge, the actual errors meet the targets on all 16 (vase and
 # loft against their corrected references: see models/make_models.py PLAIN_GAUSS and
 # DIVERGENCE), and every estimate bounds its error.  A model that does not meet them
 # would be a strict xfail here, with the measured figures.
