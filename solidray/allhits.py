@@ -34,6 +34,17 @@ __all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "ch
 # BVH leaves hold at most this many patches: a leaf test is one slab test per patch.
 _LEAF_SIZE = 4
 
+# Bins of the projected-hull grid per patch (a work setting, not a tolerance: it only
+# decides how many candidates a ray's bin lists, never which pairs pass).
+_BINS_PER_PATCH = 4
+
+# The hull rectangles' padding (_projected_hulls), in units of u times the vertices'
+# largest |a| + |b|: the hull test (_in_hull) lets a point through up to
+# 16 u (|a| + |b|) (|e_a| + |e_b|) / |e|, at most 16 sqrt(2) = 22.6 u (|a| + |b|) outside
+# an edge; 64 covers that with room for the point's own |a| + |b| and the rectangle's
+# two roundings.
+_RECT_PAD = 64.0
+
 
 @dataclass(frozen=True)
 class Hits:
@@ -246,13 +257,14 @@ class Bvh:
     def cull_arrays(self):
         """What the compiled culling takes: the node arrays, the patch boxes (P, 2, 3), and
         for :func:`build_bvh`'s ``direction`` (empty arrays without one) ``(direction (3,),
-        axes (2, 3), centre (3,), hull vertices (P, 17, 2), hull counts (P,), bin grid
-        origin (2,), bins per unit (2,), bins (2,) int, bin starts (B + 1,) int, binned
-        patches (K,) int)``."""
+        axes (2, 3), centre (3,), hull vertices (P, 17, 2), hull counts (P,), hull
+        rectangles (P, 5), bin grid origin (2,), bins per unit (2,), bins (2,) int, bin
+        starts (B + 1,) int, binned patches (K,) int)``."""
         hulls = self.hulls
         if hulls is None:
             hulls = (np.zeros(3), np.zeros((2, 3)), np.zeros(3), np.zeros((0, 17, 2)),
-                     np.zeros(0, np.int64), np.zeros(2), np.zeros(2), np.zeros(2, np.int64),
+                     np.zeros(0, np.int64), np.zeros((0, 5)), np.zeros(2), np.zeros(2),
+                     np.zeros(2, np.int64),
                      np.zeros(1, np.int64), np.zeros(0, np.int64))
         return (self.lo, self.hi, self.child, self.start, self.count, self.order,
                 self.boxes) + tuple(hulls)
@@ -329,7 +341,10 @@ def _build_bvh(plo, phi, leaf_size):
 def _projected_hulls(cps, axes, centre):
     """Per patch, the convex hull of its control points projected on the plane of
     ``axes`` (2, 3) about ``centre`` (3,): counter-clockwise vertices (P, 17, 2) (the
-    first repeated after the last) and their counts (P,) (below 3: no hull, no culling).
+    first repeated after the last), their counts (P,) (below 3: no hull, no culling), and
+    the hull's rectangle (P, 5): ``lo_a, lo_b, hi_a, hi_b`` padded by ``_RECT_PAD``
+    u of the vertices' largest ``|a| + |b|``, which is the fifth column (see
+    :func:`_in_hull`).
 
     Andrew's monotone chain on the 16 projected points; a point on a hull edge (or within
     rounding of it) is dropped, which the culling's padding covers.
@@ -337,6 +352,7 @@ def _projected_hulls(cps, axes, centre):
     n_p = cps.shape[0]
     out = np.zeros((n_p, 17, 2))
     cnt = np.zeros(n_p, np.int64)
+    rect = np.zeros((n_p, 5))
     xy = np.empty((16, 2))
     ch = np.empty((33, 2))
     for k in range(n_p):
@@ -374,26 +390,43 @@ def _projected_hulls(cps, axes, centre):
             if half == 0:
                 base = m
         if m >= 3:
+            big = 0.0
+            lo0 = lo1 = np.inf
+            hi0 = hi1 = -np.inf
             for x in range(m):
                 out[k, x, 0] = ch[x, 0]
                 out[k, x, 1] = ch[x, 1]
+                big = max(big, abs(ch[x, 0]) + abs(ch[x, 1]))
+                lo0 = min(lo0, ch[x, 0])
+                lo1 = min(lo1, ch[x, 1])
+                hi0 = max(hi0, ch[x, 0])
+                hi1 = max(hi1, ch[x, 1])
             out[k, m, 0] = ch[0, 0]
             out[k, m, 1] = ch[0, 1]
             cnt[k] = m
-    return out, cnt
+            pad = _RECT_PAD * 2.0 ** -53 * big
+            rect[k, 0] = lo0 - pad
+            rect[k, 1] = lo1 - pad
+            rect[k, 2] = hi0 + pad
+            rect[k, 3] = hi1 + pad
+            rect[k, 4] = big
+    return out, cnt, rect
 
 
 @njit(**CALL)
-def _in_hull(hx, hn, p, pa, pb):
+def _in_hull(hx, hn, hr, p, pa, pb):
     """Whether plane point (pa, pb) lies in patch p's projected hull, padded outwards by
     16 u of the coordinates' magnitude (the rounding of both projections and of the edge
-    tests); True where the patch has no hull."""
+    tests), and in the hull's padded rectangle ``hr[p]`` (:func:`_projected_hulls`; it
+    only cuts off the padding's spikes at very sharp vertices, and makes the rectangle,
+    which the bins are built from, hold every point that passes); True where the patch
+    has no hull."""
     m = hn[p]
     if m < 3:
         return True
-    big = abs(pa) + abs(pb)
-    for x in range(m):
-        big = max(big, abs(hx[p, x, 0]) + abs(hx[p, x, 1]))
+    if pa < hr[p, 0] or pb < hr[p, 1] or pa > hr[p, 2] or pb > hr[p, 3]:
+        return False
+    big = max(abs(pa) + abs(pb), hr[p, 4])
     pad = 16.0 * 2.0 ** -53 * big
     for x in range(m):
         ex = hx[p, x + 1, 0] - hx[p, x, 0]
@@ -427,8 +460,8 @@ def build_bvh(patches, direction=None) -> Bvh:
         e1 /= np.linalg.norm(e1)
         axes = np.ascontiguousarray(np.array([e1, np.cross(d, e1)]))
         centre = 0.5 * (plo.min(axis=0) + phi.max(axis=0)) if cp.shape[0] else np.zeros(3)
-        hx, hn = _projected_hulls(cp, axes, centre)
-        hulls = (np.ascontiguousarray(d), axes, centre, hx, hn) + _bin_hulls(hx, hn)
+        hx, hn, hr = _projected_hulls(cp, axes, centre)
+        hulls = (np.ascontiguousarray(d), axes, centre, hx, hn, hr) + _bin_hulls(hn, hr)
     boxes = np.ascontiguousarray(np.stack([plo, phi], axis=1))
     if cp.shape[0] == 0:
         z = np.zeros((0, 3))
@@ -437,10 +470,13 @@ def build_bvh(patches, direction=None) -> Bvh:
     return Bvh(*_build_bvh(plo, phi, _LEAF_SIZE), boxes, hulls)
 
 
-def _bin_hulls(hx, hn):
+def _bin_hulls(hn, hr):
     """A uniform grid of bins over the projected hulls, each listing (in patch order) the
-    patches whose hull's rectangle, grown by one bin against rounding, overlaps it; about
-    four bins per patch.  Patches without a hull (hn < 3) go in every bin.
+    patches whose padded hull rectangle ``hr`` (:func:`_projected_hulls`) overlaps it;
+    about ``_BINS_PER_PATCH`` bins per patch.  Patches without a hull (hn < 3) go in
+    every bin.  A rectangle's bin range is computed from its corners with the very
+    operations :func:`_cull` uses for a ray's point, which are monotone, so every point
+    in the rectangle falls in one of its bins.
 
     Returns ``(origin (2,), bins per unit (2,), bins (2,) int, starts (B + 1,) int,
     patches (K,) int)``; bin (i, j) is ``i * bins[1] + j``.
@@ -450,19 +486,18 @@ def _bin_hulls(hx, hn):
     if n_p == 0 or not ok.any():
         return (np.zeros(2), np.zeros(2), np.zeros(2, np.int64), np.zeros(1, np.int64),
                 np.zeros(0, np.int64))
-    # Each hull's rectangle (its vertices are the first hn of the 17 rows)
-    vert = (np.arange(hx.shape[1])[None, :] < hn[:, None])[ok]
-    rlo = np.where(vert[:, :, None], hx[ok], np.inf).min(axis=1)
-    rhi = np.where(vert[:, :, None], hx[ok], -np.inf).max(axis=1)
+    rlo = hr[ok, 0:2]
+    rhi = hr[ok, 2:4]
     glo, ghi = rlo.min(axis=0), rhi.max(axis=0)
     ext = np.maximum(ghi - glo, 1e-300)
-    side = max(1, int(round(2.0 * math.sqrt(n_p))))
+    side = max(1, int(round(math.sqrt(_BINS_PER_PATCH * n_p))))
     nb = np.maximum(1, np.round(side * ext / ext.max())).astype(np.int64)
     per = nb / ext
     lo_all = np.zeros((n_p, 2), np.int64)
     hi_all = np.tile(nb - 1, (n_p, 1))
-    lo_all[ok] = np.maximum(np.floor((rlo - glo) * per).astype(np.int64) - 1, 0)
-    hi_all[ok] = np.minimum(np.floor((rhi - glo) * per).astype(np.int64) + 1, nb - 1)
+    # ((x - origin) * per, truncated: as _cull bins a ray's point)
+    lo_all[ok] = np.clip(((rlo - glo) * per).astype(np.int64), 0, nb - 1)
+    hi_all[ok] = np.clip(((rhi - glo) * per).astype(np.int64), 0, nb - 1)
     # Every (bin, patch) of the patches' bin ranges, then sorted by bin, then patch
     size = hi_all - lo_all + 1
     count = size[:, 0] * size[:, 1]
@@ -487,7 +522,7 @@ def _slab_hit(l0, l1, l2, h0, h1, h2, o0, o1, o2, d0, d1, d2, i0, i1, i2, widen)
 
 @njit(**JIT)
 def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx, hn,
-          glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1):
+          hr, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1):
     """Ray/patch pairs whose control-point boxes the rays of ``r0 .. r1`` meet, and, for a
     ray along the hull direction of :meth:`Bvh.cull_arrays`, whose projected control-point
     hulls it meets too.
@@ -564,7 +599,7 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen
         # Keep those whose hull (along the direction) and box the ray meets
         for y in range(nc):
             p = cand[y]
-            if along and not _in_hull(hx, hn, p, pa, pb):
+            if along and not _in_hull(hx, hn, hr, p, pa, pb):
                 continue
             if not _slab_hit(pbox[p, 0, 0], pbox[p, 0, 1], pbox[p, 0, 2], pbox[p, 1, 0],
                              pbox[p, 1, 1], pbox[p, 1, 2], o0, o1, o2, d0, d1, d2, i0, i1,
@@ -682,7 +717,7 @@ def _merge_sort(idx, tmp, ki, kf, lo, hi):
 
 @njit(**JIT)
 def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx,
-                hn, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
+                hn, hr, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
                 world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
                 max_results, shared, qv, gv, kb, st_q):
     """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
@@ -696,9 +731,8 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     workspace (:func:`solidray.kernel._lanes.lane_workspace`).
     """
     pair_ray, pair_patch = _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir,
-                                 haxes, hcen, hx, hn, glo, gper, gnb, gstart, gitems, origins,
-                                 dirs,
-                                 r0, r1)
+                                 haxes, hcen, hx, hn, hr, glo, gper, gnb, gstart, gitems,
+                                 origins, dirs, r0, r1)
     n_pairs = pair_ray.shape[0]
     counts = np.zeros((n_pairs, 4), np.int64)
     if nearest:

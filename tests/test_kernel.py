@@ -752,6 +752,47 @@ def test_check_rays_normalization_is_idempotent():
     np.testing.assert_array_equal(d3, [[0.0, 0.6, 0.8]])
 
 
+def test_hull_bins_list_every_patch_whose_hull_test_passes():
+    """The bin of a plane point lists every patch whose hull test (_in_hull) it passes:
+    points on and a few ulps around the hulls' vertices and edges, and the corners of
+    their padded rectangles, for patches of very different sizes and one far from the
+    grid's origin.  The bins are built from the rectangles with the operations that bin
+    a ray's point, so none is missed by rounding."""
+    from solidray.allhits import _in_hull, build_bvh
+
+    rng = np.random.default_rng(17)
+    patches = []
+    for k in range(40):
+        scale = 10.0 ** rng.uniform(-4, 0)
+        patches.append(bulged_patch(rng, bulge=rng.uniform(-0.8, 0.8)) @ random_rotation(rng).T
+                       * scale + rng.normal(scale=0.5, size=3) + (1e3 if k == 0 else 0.0))
+    P = np.array(patches)
+    d = np.array([0.3, -0.5, 0.8])
+    tree = build_bvh(P, direction=d)
+    _, axes, centre, hx, hn, hr, glo, per, nb, starts, items = tree.hulls
+    pts = []
+    for p in range(P.shape[0]):
+        v = hx[p, :hn[p] + 1]
+        w = rng.uniform(0, 1, (hn[p], 1))
+        pts += [v[:-1], v[:-1] + w * (v[1:] - v[:-1]), hr[p, [[0, 1], [2, 3], [0, 3], [2, 1]]]]
+    base = np.concatenate(pts)
+    ulp = np.spacing(np.abs(base))
+    cand = [base + s * ulp * np.array(ax) for s in (-3, -1, 1, 3) for ax in ((1, 0), (0, 1))]
+    cand = np.concatenate([base] + cand + [base * (1 + 4e-16 * rng.standard_normal(base.shape))])
+    checked = 0
+    for pa, pb in cand:
+        fa, fb = (pa - glo[0]) * per[0], (pb - glo[1]) * per[1]
+        if not (fa >= 0 and fb >= 0 and fa < nb[0] and fb < nb[1]):
+            continue    # off the grid: such a point takes the BVH
+        b = int(fa) * nb[1] + int(fb)
+        listed = set(items[starts[b]:starts[b + 1]].tolist())
+        for p in range(P.shape[0]):
+            if _in_hull(hx, hn, hr, p, pa, pb):
+                assert p in listed, (pa, pb, p)
+                checked += 1
+    assert checked > 1000
+
+
 def test_hull_culling_takes_rays_checked_twice():
     """Rays along a BVH's hull direction that went through check_rays first (as
     grouping.spans passes them on) are culled by the hulls, not by the boxes alone."""
