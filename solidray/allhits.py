@@ -448,8 +448,10 @@ def build_bvh(patches, direction=None) -> Bvh:
     patch's loose 3D box lets through (about 3x fewer pairs on surfaces of revolution).
     """
     cp = check_patches(patches)
-    plo = cp.min(axis=(1, 2))
-    phi = cp.max(axis=(1, 2))
+    # (over a (P, 3, 16) copy: numpy reduces the middle axes of (P, 4, 4, 3) ~3x slower)
+    per_patch = np.ascontiguousarray(cp.reshape(-1, 16, 3).transpose(0, 2, 1))
+    plo = per_patch.min(axis=2)
+    phi = per_patch.max(axis=2)
     hulls = None
     if direction is not None:
         # Normalized exactly as check_rays normalizes the rays' directions
@@ -504,13 +506,12 @@ def _bin_hulls(hn, hr):
     k = np.repeat(np.arange(n_p), count)
     t = np.arange(k.size) - np.repeat(np.cumsum(count) - count, count)
     b = (lo_all[k, 0] + t // size[k, 1]) * nb[1] + lo_all[k, 1] + t % size[k, 1]
-    items = np.column_stack([b, k])
-    order = np.lexsort((items[:, 1], items[:, 0]))
-    items = items[order]
-    counts = np.bincount(items[:, 0], minlength=int(nb[0] * nb[1]))
+    # (k ascends already: a stable sort by bin keeps each bin's patches in order)
+    order = np.argsort(b, kind="stable")
+    counts = np.bincount(b, minlength=int(nb[0] * nb[1]))
     starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return (glo.astype(float), per.astype(float), nb, starts,
-            np.ascontiguousarray(items[:, 1].astype(np.int64)))
+            np.ascontiguousarray(k[order].astype(np.int64)))
 
 
 @njit(**INLINE)

@@ -974,7 +974,7 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     keep = np.ones(first.shape[0], bool)
     done = np.zeros(first.shape[0], bool)
     if refine:
-        size = _patch_boxes(cp_all, np.zeros(cp_all.shape[0], np.int64), 1)[0]
+        size = patches.boxes[0]
         _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep, done,
                 tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band))
     # Step 2: trimming
@@ -1049,10 +1049,7 @@ def _patch_boxes(cp, solid, n_solids):
 
 def _solid_boxes(patches: PatchSet):
     """(n_solids, 3) lo, hi: each solid's control-point box."""
-    cp = np.ascontiguousarray(patches.control_points, dtype=np.float64)
-    _, lo, hi = _patch_boxes(cp, np.ascontiguousarray(patches.solid, dtype=np.int64),
-                             patches.n_solids)
-    return lo, hi
+    return patches.boxes[1:]
 
 
 def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside_fn):

@@ -176,7 +176,7 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     widened by 1e-9 of the diagonal so that no ray is exactly on its edge.
     """
     pts = np.asarray(control_points, float).reshape(-1, 3)
-    lo3, hi3 = pts.min(axis=0), pts.max(axis=0)
+    lo3, hi3 = tolerances.point_bounds(pts)
     c = 0.5 * (lo3 + hi3)
     diag = tolerances.length_scale(pts)
     d = np.asarray(direction, float)
@@ -187,9 +187,10 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     axes = np.array([e1, e2, d])
     loc = (pts - c) @ axes.T
     pad = tolerances.MASSPROPS_PLANE_PAD_REL * diag
-    lo = loc[:, :2].min(axis=0) - pad
-    hi = loc[:, :2].max(axis=0) + pad
-    t_lo, t_hi = float(loc[:, 2].min()), float(loc[:, 2].max())
+    llo, lhi = tolerances.point_bounds(loc)
+    lo = llo[:2] - pad
+    hi = lhi[:2] + pad
+    t_lo, t_hi = float(llo[2]), float(lhi[2])
     return RayFrame(c, axes, lo, hi, t_lo, t_hi, t_lo - tolerances.MASSPROPS_START_REL * diag,
                     diag)
 
@@ -1792,7 +1793,9 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
     area = (np.linalg.norm(np.cross(Su, Sv), axis=-1) * np.outer(w, w)).reshape(P, 16).sum(axis=1)
     err = np.asarray([fit_error_of_face(f) for f in patches.face], float)
     loc = np.abs((cp.reshape(P, 16, 3) - frame.center) @ frame.axes.T)
-    ext = loc.max(axis=1)            # (P, 3): max |a|, |b|, |t| about c
+    # (P, 3): max |a|, |b|, |t| about c (over a (P, 3, 16) copy: numpy reduces a middle
+    # axis slowly)
+    ext = np.ascontiguousarray(loc.transpose(0, 2, 1)).max(axis=2)
     ta = ext[:, 2]
     dA = area * err
     A, B = ext[:, 0], ext[:, 1]

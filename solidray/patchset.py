@@ -80,6 +80,15 @@ class PatchSet:
         """
         return tolerances.length_scale(self.control_points)
 
+    @cached_property
+    def boxes(self):
+        """``(size (P,), lo (S, 3), hi (S, 3))``: each patch's control-point box diagonal
+        and each solid's control-point box (:func:`solidray.grouping._patch_boxes`),
+        computed once: every cast asks for them (13k patches of a sphere take ~1 ms, over
+        a hundred casts in a mass-property run)."""
+        from .grouping import _patch_boxes
+        return _patch_boxes(self.control_points, self.solid, self.n_solids)
+
     @classmethod
     def from_patches(cls, patches, solid=None, sign=None) -> "PatchSet":
         """Untrimmed patches, each its own face, identity parameter map.
