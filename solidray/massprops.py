@@ -43,7 +43,8 @@ the two measures what the model leaves.  A model is used only if its line separa
 two groups' rays exactly and every fit is well posed; its own uncertainty (its integral's
 change when its line moves by the fits' largest residual: the band no ray samples) is
 added to the estimate.  Cells the models do not fit (three groups, a thin group) are left
-to subdivision.
+to subdivision: split regardless while larger than ``2**-MASSPROPS_UNMODELLED_LEVELS``
+of the plane, since their parent-children difference can agree by accident.
 
 *Hidden structure* (:func:`_hidden_structure`).  A leaf whose value rays do not see a
 structure that one of its children's corner rays, or a finer neighbour's ray on its
@@ -51,7 +52,8 @@ boundary, sees (a hole between the rays, a silhouette clipping an empty cell) is
 its area times the smallest chord difference between that ray and its value rays.
 
 Refinement is greedy and global: each round, the leaves whose scaled errors are largest
-are split until the rest would be half of what the budget allows; leaves whose rays
+are split until the rest would be ``MASSPROPS_SPLIT_GOAL`` of what the budget allows;
+leaves whose rays
 (own and children's) do not all cross the same sequence of faces with the same entry/exit
 pattern are split regardless while larger than ``2**-STRUCTURE_LEVELS`` of the plane
 (this is what catches a feature that the coarse rays straddle by luck).  All cells of a
@@ -1110,6 +1112,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     max_level = tolerances.MASSPROPS_MAX_LEVEL
     # levels below the base grid at which a cell is 2**-STRUCTURE_LEVELS of the plane
     struct_level = tolerances.MASSPROPS_STRUCTURE_LEVELS - int(round(math.log2(max(nx, ny))))
+    bare_level = tolerances.MASSPROPS_UNMODELLED_LEVELS - int(round(math.log2(max(nx, ny))))
     if max_rays is None:
         max_rays = tolerances.MASSPROPS_MAX_RAYS
     chord = frame.t_hi - frame.t_lo
@@ -1262,13 +1265,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                 Qf[sel] += co
                 val[sel] += ck
         err = child_factor * np.abs(Qf - val)
+        # cells of several structure groups that no kink or fold model fits
+        bare = np.zeros(frontier.shape[0], bool)
+        if use_model[0] and sel.size:
+            bare[sel[model_kind[sel] == 0]] = True
         unc_f = np.zeros_like(err)
         if use_model[0] and sel.size:
             err[sel] += un
             unc_f[sel] = un
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
-        force = ~same & (L + 1 < struct_level)
+        force = (~same & (L + 1 < struct_level)) | (bare & (L + 1 < bare_level))
         # Child-corner rays that no value ray agrees with (fixed once the children are
         # cast; a leaf whose rays and corners all agree has none)
         phid = np.zeros(frontier.shape[0], bool)
@@ -1316,9 +1323,10 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             rest = np.where(split, 0.0, s)
             order = np.lexsort((leaf_cell, -rest))   # largest first, ties by cell id
             cum = rest.sum() - np.cumsum(rest[order])
-            # split the largest until what remains is at most half of what the budget
-            # allows (the propagated ratio is about proportional to the scaled sum)
-            goal = 0.5 * total * q_share / r_q
+            # split the largest until what remains is at most MASSPROPS_SPLIT_GOAL of
+            # what the budget allows (the propagated ratio is about proportional to the
+            # scaled sum)
+            goal = tolerances.MASSPROPS_SPLIT_GOAL * total * q_share / r_q
             need = np.searchsorted(-cum, -goal, side="left") + 1
             pick = order[:need]
             split[pick[can[pick]]] = True

@@ -200,6 +200,13 @@ MASSPROPS_QUADRATURE_FLOOR = 0.25
 #: the actual errors with this factor.
 MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
+#: Each round splits the leaves with the largest estimates until the others' sum is at
+#: most this share of what the budget allows (a work setting: the stopping test does not
+#: depend on it).  The split leaves' children then have to fit in the rest, so a share
+#: near 1 can take an extra round, while a small one spends rays on leaves that were
+#: already good enough.
+MASSPROPS_SPLIT_GOAL = 0.85
+
 #: The projection rectangle is the control points' projection widened by this fraction of
 #: the diagonal, so that no ray runs exactly along the box's edge.
 MASSPROPS_PLANE_PAD_REL = 1e-9
@@ -244,6 +251,18 @@ MASSPROPS_MAX_LEVEL = 18
 #: can agree with its children by luck; at 1/64 of the part the quadtree's own estimate
 #: is trusted).
 MASSPROPS_STRUCTURE_LEVELS = 6
+
+#: ...and cells of several structure groups that no kink or fold model fits (three groups,
+#: a thin group: two edges or an edge and a silhouette meeting) down to
+#: 2**-UNMODELLED_LEVELS: they are not in the asymptotic regime MASSPROPS_CHILD_ERROR_FACTOR
+#: assumes, and their parent-children difference can agree by accident.  Found on
+#: bspline_block at 1e-6 (session 10, each leaf against the sum of a 1e-7 run's leaves in
+#: it): with 6 levels only, two such leaves 2**-5 of the plane's side carried 1.7e-7 and
+#: 1.5e-7 of the volume as error on estimates of 4e-10 and 2e-10 (the whole estimate,
+#: 4.0e-7, still held the 3.0e-7 total by what the other leaves over-charge); with 8 the
+#: largest such leaf error is 2.5e-8 (estimate 7e-10: single leaves stay unreliable, in
+#: sum these leaves' estimate is 0.9 of their errors' sum) and the total 4.8e-8.
+MASSPROPS_UNMODELLED_LEVELS = 8
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  It is a ray

@@ -382,8 +382,8 @@ def test_model_coarse_against_occt(name):
 
 
 # Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
-# `python bench/massprops.py` (2-core machine, session 9, 1c85d1e): 0.8-5.0 s per model
-# (loft 11.9 s); 10 of the 16 converge, the actual errors meet the targets on all 16 (vase and
+# `python bench/massprops.py` (2-core machine, session 10): 0.8-5.0 s per model
+# (loft 12-15 s); 11 of the 16 converge, the actual errors meet the targets on all 16 (vase and
 # loft against their corrected references: see models/make_models.py PLAIN_GAUSS and
 # DIVERGENCE), and every estimate bounds its error.  A model that does not meet them
 # would be a strict xfail here, with the measured figures.
@@ -422,6 +422,36 @@ def test_model_default_tolerance_against_occt(name):
     assert rel["inertia"] <= 1e-5
     for k in err:
         assert err[k] <= est[k]
+
+
+def test_unmodelled_cells_are_split_to_their_level():
+    """Regression (bspline_block at 1e-6, session 10): two cells 2**-5 of the plane's side
+    whose rays fell in three structure groups, which no kink or fold model fits, carried
+    1.7e-7 and 1.5e-7 of the volume as error on estimates of 4e-10 and 2e-10 (their rule
+    agreed with their children's by accident); the total estimate, 4.0e-7, held the 3.0e-7
+    total error only by what other leaves over-charge.  Such cells are now split while
+    larger than 2**-MASSPROPS_UNMODELLED_LEVELS of the plane: none is left coarser, and
+    the volume error (4.8e-8 measured) is well inside its estimate."""
+    from solidray import massprops as mpm
+    from solidray.allhits import build_bvh
+
+    tol = 1e-6
+    _, src, ps, fit_of = mpm._prepare(MODELS / REF["models"]["bspline_block"]["file"], None,
+                                      tol)[0][0]
+    frame = ray_frame(ps.control_points)
+    cfg = mpm.kernel_config(tol)
+    cast = mpm._make_caster(mpm._Solid1(src, ps, frame, build_bvh(
+        ps.control_points, direction=frame.axes[2])), cfg, True, None, mpm.repair_config(cfg))
+    q = integrate_rays(cast, frame, tol, fixed_errors=mpm._face_fit_bounds(ps, fit_of, frame))
+    assert q.converged
+    lvl, _, _, nx, ny = q.leaves
+    bare = ~q.leaf_uniform & (q.leaf_model == 0)
+    assert bare.any()
+    bare_level = tolerances.MASSPROPS_UNMODELLED_LEVELS - int(round(math.log2(max(nx, ny))))
+    assert np.all(lvl[bare] + 1 >= bare_level)
+    V = occt_ref("bspline_block")[0]
+    # (moments are about the frame's centre: the volume is the first)
+    assert abs(q.moments[0] - V) <= 0.5 * q.errors["quadrature"][0]
 
 
 # ---------------------------------------------------------------------------------------
