@@ -581,7 +581,7 @@ def _intersections(ray, patch, u0, u1, v0, v1, t_in, t_out):
 
 @njit(**_JIT)
 def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterations,
-            residual_rel, band):
+            residual_rel, band, step_stop):
     """Newton on S(u, v) - o - t d = 0 from the chip's averages, in place.
 
     Where it converges (residual at most ``residual_rel`` of the patch's size, (u, v)
@@ -608,7 +608,11 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
     done : (m,) bool
         Set where Newton converged.
     iterations : int
+        At most this many steps...
     residual_rel, band : float
+    step_stop : float
+        ...stopping after a step below this in u and v (and in t, relative to the patch's
+        size).
     """
     for k in range(u.shape[0]):
         p = patch[k]
@@ -632,6 +636,9 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
                 res = _norm3(rx, ry, rz)
                 break
             uu, vv, tt = u1, v1, t1
+            if (abs(s0) <= step_stop and abs(s1) <= step_stop
+                    and abs(s2) <= step_stop * size[p]):
+                break   # converged: what is left is below round-off
         if np.isnan(res):
             sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
             res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
@@ -976,7 +983,8 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     if refine:
         size = patches.boxes[0]
         _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep, done,
-                tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band))
+                tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band),
+                tolerances.NEWTON_STEP_STOP)
     # Step 2: trimming
     face = patches.face[i_patch]
     trimmed = face >= 0

@@ -152,6 +152,13 @@ DEGENERATE_NORMAL_REL = 1e-12
 #: convergence from ~2**-21 reaches float64 round-off in 2-3 steps; 6 leave margin).
 NEWTON_STEPS = 6
 
+#: ...but Newton stops after a step this small (in u and v, and in t relative to the
+#: patch's size): the error after it is about C s**2 (C the patch's second over first
+#: derivative, O(1) in parameter units), 1e-18 here, below round-off, so further steps
+#: only wander in round-off (measured on the sphere at 1e-5: the third step's median is
+#: 2.7e-14 and 95% of intersections ran all 6 steps, none reaching a fixed point).
+NEWTON_STEP_STOP = 1e-9
+
 #: A polished root is accepted when |S(u, v) - o - t d| is below this fraction of its
 #: patch's size (float64 evaluation of a cubic reaches ~1e-15; 1e-10 rejects the
 #: non-converged, e.g. at tangencies where the chip's average is kept instead).
