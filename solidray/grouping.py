@@ -379,11 +379,25 @@ def _is_sorted(ray, solid, t):
     return True
 
 
+@njit(**_JIT)
+def _nondecreasing(x):
+    for k in range(1, x.shape[0]):
+        if x[k] < x[k - 1]:
+            return False
+    return True
+
+
 def _lexsort3(ray, solid, t):
-    """np.lexsort((t, solid, ray)), skipping the sort when the rows are in order already."""
+    """np.lexsort((t, solid, ray)), skipping the sort when the rows are in order already;
+    otherwise a stable sort by ray (the rows are a few ray-ordered runs: a cast and its
+    re-casts), then each ray's run sorted alone by (solid, t), stably: the same
+    permutation, without a three-key sort of every row."""
     if _is_sorted(ray, solid, t):
         return np.arange(ray.shape[0])
-    return np.lexsort((t, solid, ray))
+    ray = np.ascontiguousarray(ray)
+    idx = (np.arange(ray.shape[0]) if _nondecreasing(ray)
+           else np.argsort(ray, kind="stable"))
+    return _order_by_ray(idx, ray, np.ascontiguousarray(solid), np.ascontiguousarray(t))
 
 
 @njit(**_JIT, inline="always")

@@ -411,3 +411,26 @@ def test_repair_config_must_be_all_mode():
     d = np.array([[0.0, 0.0, 1.0]])
     with pytest.raises(ValueError, match="all-intersections"):
         spans(cube(), o, d, repair_config=KernelConfig(max_depth=21, mode="nearest"))
+
+
+def test_lexsort3_is_numpys_lexsort():
+    """_lexsort3's shortcuts (in order already; in ray order, each ray's run sorted
+    alone) give np.lexsort((t, solid, ray)) exactly: ties kept in order, NaN last."""
+    from solidray.grouping import _lexsort3
+
+    rng = np.random.default_rng(1)
+    for trial in range(120):
+        n = int(rng.integers(0, 2000))
+        ray = rng.integers(0, n // 3 + 1, n)
+        if trial % 3:
+            ray = np.sort(ray)          # a cast's order: the run-by-run path
+        solid = rng.integers(0, 3, n)
+        if trial % 2:
+            t = rng.choice(np.array([0.0, 1.0, 2.0, np.nan, -1.0, 0.5]), n)   # many ties
+        else:
+            t = rng.normal(size=n)
+        order = np.lexsort((t, solid, ray))
+        np.testing.assert_array_equal(_lexsort3(ray, solid, t), order)
+        # already sorted: the identity
+        np.testing.assert_array_equal(_lexsort3(ray[order], solid[order], t[order]),
+                                      np.arange(n))
