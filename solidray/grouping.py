@@ -53,6 +53,27 @@ REASONS = ("count goes negative", "count exceeds one", "count does not return to
            "origin outside the solid's box but count starts inside")
 
 
+@njit(**_JIT)
+def _every_row_kernel(index, n):
+    if index.shape[0] != n:
+        return False
+    for k in range(n):
+        if index[k] != k:
+            return False
+    return True
+
+
+def _every_row(index, n) -> bool:
+    """Whether ``index`` (a bool mask or an int array) selects rows 0 .. n-1 in order."""
+    if index.ndim != 1:
+        return False
+    if index.dtype == np.bool_:
+        return index.shape[0] == n and bool(index.all())
+    if not np.issubdtype(index.dtype, np.integer):
+        return False
+    return _every_row_kernel(np.ascontiguousarray(index, dtype=np.int64), n)
+
+
 @dataclass(frozen=True)
 class Crossings:
     """Where rays cross solids' surfaces, one row per crossing.
@@ -97,7 +118,12 @@ class Crossings:
         return self.ray.shape[0]
 
     def take(self, index, rays=None) -> "Crossings":
-        """The rows ``index`` (a mask or indices); ``rays`` maps their ray numbers."""
+        """The rows ``index`` (a mask or indices); ``rays`` maps their ray numbers.  Every
+        row in order (an all-true mask, ``arange(n)``: what a cast without a drop or a
+        re-sort asks for) is this object itself, uncopied."""
+        index = np.asarray(index)
+        if rays is None and _every_row(index, len(self)):
+            return self
         out = {f: getattr(self, f)[index] for f in self.__dataclass_fields__}
         if rays is not None:
             out["ray"] = rays[out["ray"]]
