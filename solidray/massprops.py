@@ -883,24 +883,27 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
             # a bit
             size = block if n > block else -(-n // nt)
             bounds = [(s, min(s + size, n)) for s in range(0, n, size)]
+            # Each block writes its rows into the whole cast's arrays, on its thread
+            # (concatenating the blocks' arrays afterwards was serial work)
+            out = _Cast(np.empty((n, 3)), np.empty(n, np.int64), np.empty(n, bool),
+                        np.empty((n, 3, 3)), 0, 0, 0, np.empty(n, np.int64),
+                        np.empty((n, tolerances.MASSPROPS_MODEL_MAX_CROSSINGS), np.int64))
 
             def one(se):
-                return cast1(a[se[0]:se[1]], b[se[0]:se[1]], 1)
+                p = cast1(a[se[0]:se[1]], b[se[0]:se[1]], 1)
+                rows = slice(se[0], se[1])
+                for f in ("T", "sig", "bad", "bounds", "ncross", "faces"):
+                    getattr(out, f)[rows] = getattr(p, f)
+                return p.inconsistent, p.repaired, p.crossings, p.deepened
 
             if nt > 1:
                 with ThreadPoolExecutor(min(nt, len(bounds))) as pool:
-                    parts = list(pool.map(one, bounds))
+                    counts = list(pool.map(one, bounds))
             else:
-                parts = [one(se) for se in bounds]
-            return _Cast(np.concatenate([p.T for p in parts]),
-                         np.concatenate([p.sig for p in parts]),
-                         np.concatenate([p.bad for p in parts]),
-                         np.concatenate([p.bounds for p in parts]),
-                         sum(p.inconsistent for p in parts), sum(p.repaired for p in parts),
-                         sum(p.crossings for p in parts),
-                         np.concatenate([p.ncross for p in parts]),
-                         np.concatenate([p.faces for p in parts]),
-                         sum(p.deepened for p in parts))
+                counts = [one(se) for se in bounds]
+            out.inconsistent, out.repaired, out.crossings, out.deepened = (
+                int(sum(c[k] for c in counts)) for k in range(4))
+            return out
         return cast1(a, b, nt)
 
     def cast1(a, b, threads) -> _Cast:
@@ -1060,6 +1063,38 @@ class _Rows:
         return self._buf[:self._n]
 
 
+class _Corners:
+    """Every corner ray cast so far, by its key on the finest grid: ``keys`` (N,) int,
+    sorted, with their signatures ``sig`` (N,) int and ray sums ``T`` (N, 3), as arrays (a
+    dict took a Python step per key at every lookup)."""
+
+    def __init__(self):
+        self.keys = np.zeros(0, np.int64)
+        self.sig = np.zeros(0, np.int64)
+        self.T = np.zeros((0, 3))
+
+    def __len__(self):
+        return self.keys.shape[0]
+
+    def missing(self, keys):
+        """The sorted unique ``keys`` (k,) that are not stored yet."""
+        at = np.searchsorted(self.keys, keys)
+        have = at < self.keys.shape[0]
+        have[have] = self.keys[at[have]] == keys[have]
+        return keys[~have]
+
+    def add(self, keys, sig, T):
+        """Store new ``keys`` (sorted, unique, none stored) with their ``sig``, ``T``."""
+        at = np.searchsorted(self.keys, keys)
+        self.keys = np.insert(self.keys, at, keys)
+        self.sig = np.insert(self.sig, at, np.asarray(sig, np.int64))
+        self.T = np.insert(self.T, at, T, axis=0)
+
+    def index(self, keys):
+        """Rows of stored ``keys`` (any shape)."""
+        return np.searchsorted(self.keys, keys)
+
+
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True) -> QuadratureResult:
@@ -1131,8 +1166,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
               "hidden": 0}
 
-    corner_sig = {}
-    corner_T = {}
+    corners = _Corners()
     top = max_level + 1
     kmul = (max(nx, ny) << top) + 1
 
@@ -1155,15 +1189,13 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         gj = ((cj[:, None] + np.array([0, 0, 1, 1])[None]) << sh)
         keys = gi * kmul + gj
         new = np.unique(keys.ravel())
-        new = np.array([x for x in new.tolist() if x not in corner_sig], np.int64)
+        new = corners.missing(new)
         ca = frame.lo[0] + (new // kmul) * (span[0] / (nx * 2.0 ** top))
         cb = frame.lo[1] + (new % kmul) * (span[1] / (ny * 2.0 ** top))
         res = cast(np.concatenate([a, ca]), np.concatenate([b, cb]))
         m = a.shape[0]
-        for key, sg, tr in zip(new.tolist(), res.sig[m:].tolist(), res.T[m:]):
-            corner_sig[key] = sg
-            corner_T[key] = tr
-        csig = np.array([corner_sig[x] for x in keys.ravel().tolist()], np.int64).reshape(k, 4)
+        corners.add(new, res.sig[m:], res.T[m:])
+        csig = corners.sig[corners.index(keys)]
         counts["rays"] += a.shape[0] + new.shape[0]
         counts["inconsistent"] += res.inconsistent
         counts["repaired"] += res.repaired
@@ -1283,7 +1315,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         ns = np.flatnonzero(~same)
         if ns.size:
             phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], ci_l.rows, cj_l.rows,
-                                              sigf_l.rows, csig_l.rows, Tf_l.rows, corner_T,
+                                              sigf_l.rows, csig_l.rows, Tf_l.rows, corners,
                                               top, kmul)
         leaf_phid = np.concatenate([leaf_phid, phid])
         leaf_pdT = np.concatenate([leaf_pdT, pdT])
@@ -1302,7 +1334,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         can = lv + 2 <= max_level
         hidden, charge = _hidden_structure(
             leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
-            Tf_l.rows, corner_sig, corner_T, top, kmul, frame, span, nx, ny, hidden_share,
+            Tf_l.rows, corners, top, kmul, frame, span, nx, ny, hidden_share,
             probe=(leaf_phid, leaf_pdT))
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
@@ -1381,7 +1413,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                              else np.zeros(order.shape[0], bool)))
 
 
-def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul):
+def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corners, top, kmul):
     """The child-corner part of :func:`_hidden_structure` for leaves with children
     ``kids`` (m, 4) at levels ``lvl`` (m,): which leaves a child's corner ray sees a
     signature that none of their value rays has, and per ray sum the largest (over such
@@ -1416,7 +1448,7 @@ def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul):
             gi = (kci + np.array([0, 1, 0, 1])[None, None]) << sh
             gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
             keys = (gi * kmul + gj).reshape(ii.size, -1)
-            pT = np.array([corner_T[x] for x in keys.ravel().tolist()]).reshape(ii.size, -1, 3)
+            pT = corners.T[corners.index(keys.ravel())].reshape(ii.size, -1, 3)
             diff = np.abs(pT[:, :, None, :] - vT[ii][:, None, :, :]).min(axis=2)  # (i, 16, 3)
             diff[seen[ii]] = 0.0
             dT[st + ii] = diff.max(axis=1)
@@ -1424,7 +1456,7 @@ def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corner_T, top, kmul):
     return hidden, dT
 
 
-def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corner_T, top,
+def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
                       kmul, frame, span, nx, ny, share, probe):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
@@ -1447,7 +1479,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     sigf : (cells, r) int
         Every cell's Gauss-ray signatures, ``Tf`` (cells, r, 3) their ray sums, ``csig``
         (cells, 4) the corners' signatures.
-    corner_sig, corner_T : dict
+    corners : _Corners
         Every corner ray cast so far (signature, ray sums (3,)), by its key on the finest
         grid.
     top, kmul : int
@@ -1484,9 +1516,9 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
     allv = sigf[kids].reshape(m, -1)
     vuni = np.all(allv == vals0[:, None], axis=1) & ~hidden
     idx = np.flatnonzero(vuni)
-    if idx.size and corner_sig:
-        keys = np.fromiter(corner_sig.keys(), np.int64, len(corner_sig))
-        sg = np.fromiter(corner_sig.values(), np.int64, len(corner_sig))
+    if idx.size and len(corners):
+        keys = corners.keys
+        sg = corners.sig
         gi, gj = keys // kmul, keys % kmul
         bad = np.zeros(idx.size, bool)
         sh = (top - lvl[idx]).astype(np.int64)
@@ -1520,7 +1552,8 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corner_sig, corn
                     if ss[p] != want[q]:
                         kk = ks[p]
                         key = kk if is_i else (kk % kmul) * kmul + kk // kmul
-                        worst = np.maximum(worst, np.abs(corner_T[int(key)] - vT).min(axis=0))
+                        worst = np.maximum(worst, np.abs(corners.T[corners.index(key)]
+                                                         - vT).min(axis=0))
             dT[leaf] = worst
             hidden[leaf] = True
             frac[leaf] = share[1]
