@@ -44,7 +44,8 @@ two groups' rays exactly and every fit is well posed; its own uncertainty (its i
 change when its line moves by the fits' largest residual: the band no ray samples) is
 added to the estimate.  Cells the models do not fit (three groups, a thin group) are left
 to subdivision: split regardless while larger than ``2**-MASSPROPS_UNMODELLED_LEVELS``
-of the plane, since their parent-children difference can agree by accident.
+of the plane and their whole content (area x the box's chord) exceeds the volume's
+tolerance, since their parent-children difference can agree by accident.
 
 *Hidden structure* (:func:`_hidden_structure`).  A leaf whose value rays do not see a
 structure that one of its children's corner rays, or a finer neighbour's ray on its
@@ -1307,7 +1308,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             unc_f[sel] = un
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
-        force = (~same & (L + 1 < struct_level)) | (bare & (L + 1 < bare_level))
+        # (an unmodelled cell only while its whole content, area x the box's chord, could
+        # still exceed the volume's tolerance: a coarse tolerance does not need them)
+        content = span[0] * span[1] / (nx * ny * 4.0 ** L) * chord
+        force = (~same & (L + 1 < struct_level)) | (
+            bare & (L + 1 < bare_level) & (content > tolerance * scale[0]))
         # Child-corner rays that no value ray agrees with (fixed once the children are
         # cast; a leaf whose rays and corners all agree has none)
         phid = np.zeros(frontier.shape[0], bool)

@@ -261,8 +261,10 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: ...and cells of several structure groups that no kink or fold model fits (three groups,
 #: a thin group: two edges or an edge and a silhouette meeting) down to
-#: 2**-UNMODELLED_LEVELS: they are not in the asymptotic regime MASSPROPS_CHILD_ERROR_FACTOR
-#: assumes, and their parent-children difference can agree by accident.  Found on
+#: 2**-UNMODELLED_LEVELS, while their whole content (area x the box's chord) could exceed
+#: the volume's tolerance: they are not in the asymptotic regime
+#: MASSPROPS_CHILD_ERROR_FACTOR assumes, and their parent-children difference can agree by
+#: accident.  Found on
 #: bspline_block at 1e-6 (session 10, each leaf against the sum of a 1e-7 run's leaves in
 #: it): with 6 levels only, two such leaves 2**-5 of the plane's side carried 1.7e-7 and
 #: 1.5e-7 of the volume as error on estimates of 4e-10 and 2e-10 (the whole estimate,
