@@ -382,8 +382,8 @@ def test_model_coarse_against_occt(name):
 
 
 # Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
-# `python bench/massprops.py` (2-core machine, session 10): 0.8-5.0 s per model
-# (loft 12-15 s); 11 of the 16 converge, the actual errors meet the targets on all 16 (vase and
+# `python bench/massprops.py` (2-core machine, session 10, e028766): 0.6-4.8 s per model
+# (loft 11.2 s); 11 of the 16 converge, the actual errors meet the targets on all 16 (vase and
 # loft against their corrected references: see models/make_models.py PLAIN_GAUSS and
 # DIVERGENCE), and every estimate bounds its error.  A model that does not meet them
 # would be a strict xfail here, with the measured figures.
