@@ -1574,26 +1574,35 @@ def _correct(ray_l, cells, kids, gx, gw):
     evaluation, a tuple of its cells' arrays)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
-    def gather(idx, j):
+    def where(idx):
+        """Per evaluation holding some of ``idx``: (evaluation, rows of idx, rows there)."""
         blk = np.searchsorted(sizes, idx, side="right") - 1
-        out = None
+        out = []
         for bi in np.unique(blk):
-            sel = blk == bi
-            arr = ray_l[bi][j][idx[sel] - sizes[bi]]
+            sel = np.flatnonzero(blk == bi)
+            out.append((bi, sel, idx[sel] - sizes[bi]))
+        return out
+
+    def gather(idx, at, j):
+        out = None
+        for bi, sel, rows in at:
+            arr = ray_l[bi][j][rows]
             if out is None:
                 out = np.empty((idx.shape[0],) + arr.shape[1:], arr.dtype)
             out[sel] = arr
         return out
 
     m = cells.shape[0]
+    kid_idx = kids.ravel()
+    at_cells, at_kids = where(cells), where(kid_idx)
     parts = []
     for j in range(7):
-        own = gather(cells, j)
-        kk = gather(kids.ravel(), j)
+        own = gather(cells, at_cells, j)
+        kk = gather(kid_idx, at_kids, j)
         kk = kk.reshape((m, 4 * kk.shape[1]) + kk.shape[2:])
         parts.append(np.ascontiguousarray(np.concatenate([own, kk], axis=1)))
     ra, rb, T, sig, nc, w, fs = parts
-    rect = np.ascontiguousarray(gather(cells, 7))
+    rect = np.ascontiguousarray(gather(cells, at_cells, 7))
     npar = ray_l[0][0].shape[1]
     return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
                                  nc.astype(np.int64, copy=False),
