@@ -5,6 +5,7 @@
     python bench/massprops.py --depths [--tolerance 1e-6] [--max-rays 60000] [MODEL ...]
     python bench/massprops.py --flatten-ab 3 [--tolerance 1e-6] [MODEL ...]
     python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL ...]
+    python bench/massprops.py --leaf-errors FINE [--tolerance 1e-6] [MODEL ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -28,6 +29,12 @@ part but the modelled one (whose values are more exact than a plain rule across 
 fold) it also integrates up to 200 of its leaves again with a 40 x 40 Gauss rule and gives
 the estimate over the actual error of their values (volume moment), summed and as the
 median per leaf: how pessimistic each part is.
+
+``--leaf-errors FINE`` runs each model at the tolerance and at FINE and takes the sum of
+the FINE run's leaves inside each leaf of the first as that leaf's reference value: per
+leaf kind (as ``--estimate-parts``) the leaves' volume errors, summed signed and absolute,
+against their estimates, and the leaves of largest error.  It is the measurement behind
+``tolerances.MASSPROPS_UNMODELLED_LEVELS`` (``--leaf-errors 1e-7 bspline_block``).
 
 ``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
 of a full-depth (D = 21) run per model, casts those rays again with each shallow depth D
@@ -156,6 +163,17 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
                       f"{int((dT > 1e-9).sum()):6d}", flush=True)
 
 
+LEAF_KINDS = ("hidden structure", "kink/fold model", "no model", "uniform")
+
+
+def _leaf_kinds(q):
+    """Each leaf's kind in :data:`LEAF_KINDS`: charged for hidden structure; else uniform;
+    else with a kink or fold model; else none fits."""
+    return np.where(q.leaf_hidden, LEAF_KINDS[0],
+                    np.where(q.leaf_uniform, LEAF_KINDS[3],
+                             np.where(q.leaf_model > 0, LEAF_KINDS[1], LEAF_KINDS[2])))
+
+
 def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
     """The ``--estimate-parts`` table (see the module's docstring)."""
     print(f"tolerance {tol:g}; shares of the quadrature's inertia estimate by leaf kind; "
@@ -168,15 +186,8 @@ def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
     pw = np.repeat(gw, fine) * np.tile(gw, fine)
     rng = np.random.default_rng(0)
     for name in names:
-        parts = _mp._prepare(ROOT / "models" / REF["models"][name]["file"], None, tol)[0]
-        _, src, ps, fit_of = parts[0]
-        frame = _mp.ray_frame(ps.control_points)
-        cfg = _mp.kernel_config(tol)
-        cast = _mp._make_caster(_mp._Solid1(src, ps, frame, build_bvh(
-            ps.control_points, direction=frame.axes[2])), cfg, True, threads,
-            _mp.repair_config(cfg))
-        q = _mp.integrate_rays(cast, frame, tol, max_rays=max_rays,
-                               fixed_errors=_mp._face_fit_bounds(ps, fit_of, frame))
+        frame, cast, q = _mp._quadrature(ROOT / "models" / REF["models"][name]["file"], tol,
+                                         max_rays=max_rays, threads=threads)
         imax = _mp._moment_scales(q.moments, frame, False)[4]
 
         def inertia(dm):
@@ -187,11 +198,9 @@ def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
         span = frame.hi - frame.lo
         ha, hb = span[0] / (nx * 2.0 ** lv), span[1] / (ny * 2.0 ** lv)
         a0, b0 = frame.lo[0] + ci * ha, frame.lo[1] + cj * hb
-        uni, kind, hid = q.leaf_uniform, q.leaf_model, q.leaf_hidden
-        kinds = (("hidden structure", hid), ("kink/fold model", ~hid & ~uni & (kind > 0)),
-                 ("no model", ~hid & ~uni & (kind == 0)), ("uniform", ~hid & uni))
-        for row, (label, sel) in enumerate(kinds):
-            idx = np.flatnonzero(sel)
+        kind = _leaf_kinds(q)
+        for row, label in enumerate(LEAF_KINDS):
+            idx = np.flatnonzero(kind == label)
             share = inertia(q.leaf_errors[idx].sum(axis=0)) / total if idx.size else 0.0
             summed = med = float("nan")
             # (a modelled leaf's value is more exact than a plain 40 x 40 rule across its
@@ -211,6 +220,49 @@ def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
                   flush=True)
 
 
+
+
+def leaf_errors(names, tol, fine, max_rays, threads, top=5):
+    """The ``--leaf-errors FINE`` table (see the module's docstring)."""
+    print(f"tolerance {tol:g} against {fine:g}: per leaf kind of the {tol:g} run, the actual "
+          f"error of the leaves' volume values (the {fine:g} run's leaves inside each) and "
+          f"their estimates, relative to V; then the {top} leaves of largest error")
+    print(f"{'model':18s} {'kind':17s} {'leaves':>6s} {'sum err':>9s} {'sum |err|':>9s} "
+          f"{'sum est':>9s}")
+    for name in names:
+        path = ROOT / "models" / REF["models"][name]["file"]
+        V = REF["models"][name]["total"]["occt"]["volume"]
+        _, _, qc = _mp._quadrature(path, tol, max_rays=max_rays, threads=threads)
+        _, _, qf = _mp._quadrature(path, fine, max_rays=max(max_rays or 0, 4_000_000),
+                                   threads=threads)
+        lc, ic, jc, nx, ny = qc.leaves
+        row = {(int(a), int(b), int(c)): k for k, (a, b, c) in enumerate(zip(lc, ic, jc))}
+        ref = np.zeros(lc.shape[0])
+        covered = np.zeros(lc.shape[0], bool)
+        for l, i, j, v in zip(*qf.leaves[:3], qf.leaf_values[:, 0]):
+            # the coarse leaf holding this fine leaf (the quadtrees share the base grid;
+            # a fine leaf coarser than the coarse run's leaves there is left out)
+            for up in range(int(l) + 1):
+                k = row.get((int(l) - up, int(i) >> up, int(j) >> up))
+                if k is not None:
+                    ref[k] += v
+                    covered[k] = True
+                    break
+        err = np.where(covered, qc.leaf_values[:, 0] - ref, 0.0) / V
+        est = qc.leaf_errors[:, 0] / V
+        kind = _leaf_kinds(qc)
+        print(f"{name:18s} {'all':17s} {lc.size:6d} {err.sum():9.2e} {np.abs(err).sum():9.2e} "
+              f"{est.sum():9.2e}  (volume error {(qc.moments[0] - V) / V:.2e}, "
+              f"{fine:g} run {(qf.moments[0] - V) / V:.2e})")
+        for label in LEAF_KINDS:
+            sel = kind == label
+            print(f"{'':18s} {label:17s} {int(sel.sum()):6d} {err[sel].sum():9.2e} "
+                  f"{np.abs(err[sel]).sum():9.2e} {est[sel].sum():9.2e}")
+        for k in np.argsort(-np.abs(err), kind="stable")[:top]:
+            print(f"{'':18s}   leaf level {lc[k]} ({ic[k]}, {jc[k]}) of {nx} x {ny}, "
+                  f"{kind[k]}: error {err[k]:+.2e}, estimate {est[k]:.2e}", flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
@@ -226,6 +278,8 @@ def main(argv=None) -> None:
                          "patches, in turns, ROUNDS rounds, instead")
     ap.add_argument("--estimate-parts", action="store_true",
                     help="split each model's inertia estimate by leaf kind instead")
+    ap.add_argument("--leaf-errors", type=float, default=None, metavar="FINE",
+                    help="each leaf's actual error against a run at tolerance FINE instead")
     args = ap.parse_args(argv)
     names = args.models or sorted(REF["models"])
     warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
@@ -235,6 +289,9 @@ def main(argv=None) -> None:
         return
     if args.estimate_parts:
         estimate_parts(names, args.tolerance, args.max_rays, args.threads)
+        return
+    if args.leaf_errors is not None:
+        leaf_errors(names, args.tolerance, args.leaf_errors, args.max_rays, args.threads)
         return
     if args.flatten_ab:
         flatten_ab(names, args.tolerance, args.flatten_ab, args.threads, args.max_rays)

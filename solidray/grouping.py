@@ -1095,11 +1095,6 @@ def _patch_boxes(cp, solid, n_solids):
     return size, lo, hi
 
 
-def _solid_boxes(patches: PatchSet):
-    """(n_solids, 3) lo, hi: each solid's control-point box."""
-    return patches.boxes[1:]
-
-
 def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside_fn):
     hits = all_hits(patches.control_points, o, d, cfg, bvh=bvh, threads=threads)
     cr = crossings_from_hits(hits, patches, o, d, face_contains=face_contains, refine=refine,
@@ -1157,7 +1152,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
     o, d = check_rays(origins, directions)
     if bvh is None:
         bvh = build_bvh(patches.control_points)
-    lo, hi = _solid_boxes(patches)
+    _, lo, hi = patches.boxes   # each solid's control-point box
 
     def outside_fn(o_now):
         def f(ray, solid):

@@ -1160,7 +1160,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     lvl_l, ci_l, cj_l = _Rows(cap), _Rows(cap), _Rows(cap)
     # per cell: its rays' signatures (k, n*n), corners' (k, 4), ray sums (k, n*n, 3)
     sigf_l, csig_l, Tf_l = _Rows(cap), _Rows(cap), _Rows(cap)
-    ray_l = []      # per evaluation: a, b, T, sig, ncross, weights, faces (k, n*n, ...), rect (k, 4)
+    ray_l = []      # per evaluation: a, b, ncross, weights, faces (k, n*n, ...), rect (k, 4)
     use_model = [bool(singular)]
     gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
     Q_l, B_l, uni_l, sig_l = _Rows(cap), _Rows(cap), _Rows(cap), _Rows(cap)
@@ -1232,8 +1232,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         if use_model[0]:
             rect = np.column_stack([frame.lo[0] + ci * ha, frame.lo[0] + (ci + 1) * ha,
                                     frame.lo[1] + cj * hb, frame.lo[1] + (cj + 1) * hb])
-            ray_l.append((a.reshape(k, n * n), b.reshape(k, n * n), res.T.reshape(k, n * n, 3),
-                          sig, np.asarray(nc[:m]).reshape(k, n * n), w.reshape(k, n * n),
+            # (the rays' sums and signatures are in Tf_l, sigf_l)
+            ray_l.append((a.reshape(k, n * n), b.reshape(k, n * n),
+                          np.asarray(nc[:m]).reshape(k, n * n), w.reshape(k, n * n),
                           np.asarray(fs[:m]).reshape(k, n * n, -1), rect))
         return np.arange(start, start + k)
 
@@ -1289,8 +1290,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         if use_model[0]:
             sel = np.flatnonzero(~same)
             if sel.size:
-                co, ck, un, model_kind[sel] = _correct(ray_l, frontier[sel], kids[sel], gq,
-                                                       gqw)
+                co, ck, un, model_kind[sel] = _correct(ray_l, sigf_l.rows, Tf_l.rows,
+                                                       frontier[sel], kids[sel], gq, gqw)
                 counts["singular"] += sel.size
                 counts["kink"] += int((model_kind == 1).sum())
                 counts["fold"] += int((model_kind == 2).sum())
@@ -1298,14 +1299,12 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                 Qf[sel] += co
                 val[sel] += ck
         err = child_factor * np.abs(Qf - val)
-        # cells of several structure groups that no kink or fold model fits
-        bare = np.zeros(frontier.shape[0], bool)
-        if use_model[0] and sel.size:
-            bare[sel[model_kind[sel] == 0]] = True
         unc_f = np.zeros_like(err)
+        bare = np.zeros(frontier.shape[0], bool)  # several groups, no kink or fold model
         if use_model[0] and sel.size:
             err[sel] += un
             unc_f[sel] = un
+            bare[sel[model_kind[sel] == 0]] = True
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
         # (an unmodelled cell only while its whole content, area x the box's chord, could
@@ -1568,10 +1567,11 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
     return hidden, charge
 
 
-def _correct(ray_l, cells, kids, gx, gw):
+def _correct(ray_l, sigf, Tf, cells, kids, gx, gw):
     """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
     children ``kids`` (m, 4), from the per-ray data stored by ``evaluate`` (``ray_l``: per
-    evaluation, a tuple of its cells' arrays)."""
+    evaluation, a tuple of its cells' arrays; ``sigf`` (cells, r), ``Tf`` (cells, r, 3):
+    every cell's ray signatures and sums)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
     def where(idx):
@@ -1595,14 +1595,16 @@ def _correct(ray_l, cells, kids, gx, gw):
     m = cells.shape[0]
     kid_idx = kids.ravel()
     at_cells, at_kids = where(cells), where(kid_idx)
-    parts = []
-    for j in range(7):
-        own = gather(cells, at_cells, j)
-        kk = gather(kid_idx, at_kids, j)
+
+    def own_and_kids(own, kk):
         kk = kk.reshape((m, 4 * kk.shape[1]) + kk.shape[2:])
-        parts.append(np.ascontiguousarray(np.concatenate([own, kk], axis=1)))
-    ra, rb, T, sig, nc, w, fs = parts
-    rect = np.ascontiguousarray(gather(cells, at_cells, 7))
+        return np.ascontiguousarray(np.concatenate([own, kk], axis=1))
+
+    ra, rb, nc, w, fs = (own_and_kids(gather(cells, at_cells, j), gather(kid_idx, at_kids, j))
+                         for j in range(5))
+    T = own_and_kids(Tf[cells], Tf[kid_idx])
+    sig = own_and_kids(sigf[cells], sigf[kid_idx])
+    rect = np.ascontiguousarray(gather(cells, at_cells, 5))
     npar = ray_l[0][0].shape[1]
     return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
                                  nc.astype(np.int64, copy=False),
@@ -1991,17 +1993,14 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     n_parts = len(parts)
     for k, (name, src, ps, fit_of) in enumerate(parts):
         t0 = time.perf_counter()
-        frame = ray_frame(ps.control_points)
-        one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
-        cast = _make_caster(one, cfg, refine, threads, rcfg)
         prog = None
         if progress is not None:
             def prog(rays, ratio, k=k, name=name):
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
-        fit = _face_fit_bounds(ps, fit_of, frame)
-        q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
-                           progress=prog, fixed_errors=fit)
+        frame, _, fit, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
+                                             threads, volume_only=volume_only,
+                                             max_rays=max_rays, progress=prog)
         errors = dict(q.errors)
         errors["fit"] = fit
         if not q.converged:
@@ -2034,6 +2033,31 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         progress(1.0, "done")
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
                           DIRECTION.copy(), cfg, warnings, import_s, rcfg)
+
+
+def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
+                      volume_only=False, max_rays=None, progress=None):
+    """One solid's ray frame, caster, fit term (10,) and :class:`QuadratureResult`, as
+    :func:`mass_properties` computes them (``src, ps, fit_of`` a part of :func:`_prepare`,
+    ``cfg, rcfg`` the chip's and the repair casts' configurations)."""
+    frame = ray_frame(ps.control_points)
+    one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
+    cast = _make_caster(one, cfg, refine, threads, rcfg)
+    fit = _face_fit_bounds(ps, fit_of, frame)
+    q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
+                       progress=progress, fixed_errors=fit)
+    return frame, cast, fit, q
+
+
+def _quadrature(source, tolerance, *, max_rays=None, threads=None):
+    """``(frame, cast, QuadratureResult)`` of the first solid of ``source`` at
+    ``tolerance`` with the defaults of :func:`mass_properties` (its chip configuration,
+    Newton, repair casts): for looking inside its quadtree (``bench/massprops.py``, tests)."""
+    _, src, ps, fit_of = _prepare(source, None, tolerance)[0][0]
+    cfg = kernel_config(tolerance)
+    frame, cast, _, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, repair_config(cfg),
+                                          True, threads, max_rays=max_rays)
+    return frame, cast, q
 
 
 def _to_global(m, frame: RayFrame):

@@ -84,8 +84,8 @@ class PatchSet:
     def boxes(self):
         """``(size (P,), lo (S, 3), hi (S, 3))``: each patch's control-point box diagonal
         and each solid's control-point box (:func:`solidray.grouping._patch_boxes`),
-        computed once: every cast asks for them (13k patches of a sphere take ~1 ms, over
-        a hundred casts in a mass-property run)."""
+        computed once: every cast asks for them (13k patches of a sphere take ~0.5 ms,
+        twice in each of over a hundred casts of a mass-property run)."""
         from .grouping import _patch_boxes
         return _patch_boxes(self.control_points, self.solid, self.n_solids)
 

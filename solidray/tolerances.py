@@ -44,8 +44,8 @@ def length_scale(points) -> float:
 def point_bounds(points):
     """``(lo (k,), hi (k,))``: the smallest and largest coordinates of ``points`` ((n, k)
     float, n >= 1), exactly as ``points.min(axis=0)``, ``points.max(axis=0)``, through a
-    transposed copy: numpy reduces the long axis of an (n, 3) array ~9x slower (1.4M
-    control points of a 90k-patch model: 16 ms against 1.8 ms per reduction)."""
+    transposed copy: numpy reduces the long axis of an (n, 3) array ~9x slower (480k
+    points, those of 30k patches: 16 ms against 1.8 ms per reduction)."""
     t = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
     return t.min(axis=1), t.max(axis=1)
 
@@ -155,8 +155,9 @@ NEWTON_STEPS = 6
 #: ...but Newton stops after a step this small (in u and v, and in t relative to the
 #: patch's size): the error after it is about C s**2 (C the patch's second over first
 #: derivative, O(1) in parameter units), 1e-18 here, below round-off, so further steps
-#: only wander in round-off (measured on the sphere at 1e-5: the third step's median is
-#: 2.7e-14 and 95% of intersections ran all 6 steps, none reaching a fixed point).
+#: only wander in round-off (session 10, with a scratch copy of the loop that counted its
+#: steps, on the sphere at 1e-5: the third step's median is 2.7e-14 and 95% of
+#: intersections ran all 6 steps, none reaching a fixed point).
 NEWTON_STEP_STOP = 1e-9
 
 #: A polished root is accepted when |S(u, v) - o - t d| is below this fraction of its
@@ -264,23 +265,25 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 #: 2**-UNMODELLED_LEVELS, while their whole content (area x the box's chord) could exceed
 #: the volume's tolerance: they are not in the asymptotic regime
 #: MASSPROPS_CHILD_ERROR_FACTOR assumes, and their parent-children difference can agree by
-#: accident.  Found on
-#: bspline_block at 1e-6 (session 10, each leaf against the sum of a 1e-7 run's leaves in
-#: it): with 6 levels only, two such leaves 2**-5 of the plane's side carried 1.7e-7 and
-#: 1.5e-7 of the volume as error on estimates of 4e-10 and 2e-10 (the whole estimate,
-#: 4.0e-7, still held the 3.0e-7 total by what the other leaves over-charge); with 8 the
-#: largest such leaf error is 2.5e-8 (estimate 7e-10: single leaves stay unreliable, in
-#: sum these leaves' estimate is 0.9 of their errors' sum) and the total 4.8e-8.
+#: accident.  Found on bspline_block at 1e-6 (session 10, ``python bench/massprops.py
+#: --leaf-errors 1e-7 bspline_block``: each leaf against the sum of a 1e-7 run's leaves in
+#: it).  With 6 levels (the same command with this set to 6) two such leaves 2**-5 of the
+#: plane's side carried 1.7e-7 and 1.5e-7 of the volume as error on estimates of 4e-10
+#: and 2e-10 (the whole estimate, 4.0e-7, held the 3.0e-7 total only by what the other
+#: leaves over-charge); with 8 the largest such leaf error is 2.5e-8 (estimate 7e-10:
+#: single leaves stay unreliable; summed, these leaves' estimate is 0.9 of their errors)
+#: and the total 4.8e-8.
 MASSPROPS_UNMODELLED_LEVELS = 8
 
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  It is a ray
 #: count, not a time, so that the result does not depend on the machine.  At the default
-#: tolerance 1e-6 (``python bench/massprops.py``, session 9, 2-core machine): with 300,000
-#: only the cone converged and plate_many_holes missed the volume target (2.3e-6); with
-#: 1,000,000, 10 of the 16 models converge (0.23-0.84M rays, 0.8-3.4 s), every model meets
-#: the accuracy targets, and the six that stop at the budget take 3.4-5.0 s (loft 11.9 s:
-#: its rays near the silhouettes graze large B-spline patches).
+#: tolerance 1e-6 (``python bench/massprops.py``, 2-core machine): in session 9, with
+#: 300,000 only the cone converged and plate_many_holes missed the volume target (2.3e-6);
+#: with 1,000,000 (session 10, e028766) 11 of the 16 models converge (0.21-0.98M rays,
+#: 0.6-3.3 s), every model meets the accuracy targets, and the five that stop at the
+#: budget take 2.6-4.8 s (loft 11.2 s: its rays near the silhouettes graze large
+#: B-spline patches).
 MASSPROPS_MAX_RAYS = 1_000_000
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays

@@ -430,19 +430,13 @@ def test_unmodelled_cells_are_split_to_their_level():
     1.7e-7 and 1.5e-7 of the volume as error on estimates of 4e-10 and 2e-10 (their rule
     agreed with their children's by accident); the total estimate, 4.0e-7, held the 3.0e-7
     total error only by what other leaves over-charge.  Such cells are now split while
-    larger than 2**-MASSPROPS_UNMODELLED_LEVELS of the plane: none is left coarser, and
-    the volume error (4.8e-8 measured) is well inside its estimate."""
-    from solidray import massprops as mpm
-    from solidray.allhits import build_bvh
+    larger than 2**-MASSPROPS_UNMODELLED_LEVELS of the plane while their content could
+    exceed the tolerance (at 1e-6, down to that level): none is left coarser, and the
+    volume error (4.8e-8 measured; ``python bench/massprops.py --leaf-errors 1e-7
+    bspline_block`` gives the per-leaf figures) is well inside its estimate."""
+    from solidray.massprops import _quadrature
 
-    tol = 1e-6
-    _, src, ps, fit_of = mpm._prepare(MODELS / REF["models"]["bspline_block"]["file"], None,
-                                      tol)[0][0]
-    frame = ray_frame(ps.control_points)
-    cfg = mpm.kernel_config(tol)
-    cast = mpm._make_caster(mpm._Solid1(src, ps, frame, build_bvh(
-        ps.control_points, direction=frame.axes[2])), cfg, True, None, mpm.repair_config(cfg))
-    q = integrate_rays(cast, frame, tol, fixed_errors=mpm._face_fit_bounds(ps, fit_of, frame))
+    _, _, q = _quadrature(MODELS / REF["models"]["bspline_block"]["file"], 1e-6)
     assert q.converged
     lvl, _, _, nx, ny = q.leaves
     bare = ~q.leaf_uniform & (q.leaf_model == 0)
