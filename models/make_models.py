@@ -564,6 +564,8 @@ def bad_inputs() -> dict:
         [cq.Workplane().box(10, 10, 10).val(),
          cq.Face.makePlane(5, 5, basePnt=(30, 0, 0))])
     write_raw(comp.wrapped, bad / "solid_and_free_face.step")
+
+    self_intersecting(bad / "self_intersecting.step")
     return {
         "not_step.step": "text that is not STEP",
         "truncated.step": "first half of a valid STEP file",
@@ -571,7 +573,19 @@ def bad_inputs() -> dict:
         "open_shell.step": "five faces of a box sewn into an open shell",
         "closed_shell.step": "a closed shell written as a shell-based surface model (no solid)",
         "solid_and_free_face.step": "a 10 mm box plus a free planar face",
+        "self_intersecting.step": "a 2 mm circle swept along a 1.5 mm arc: the tube crosses "
+                                  "itself (OCCT's BRepCheck passes it, its volume ~0)",
     }
+
+
+def self_intersecting(path: Path) -> Path:
+    """A solid whose one swept face crosses itself: the rays' crossing counts go negative
+    (massprops must refuse it)."""
+    arc = cq.Workplane("XZ").moveTo(0, 0).threePointArc((1.5, 1.5), (3, 0))
+    tube = cq.Workplane("YZ").circle(2).sweep(arc).val()
+    assert tube.isValid()
+    write_raw(tube.wrapped, path)
+    return path
 
 
 def main() -> None:

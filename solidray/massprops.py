@@ -108,6 +108,7 @@ from .bezier import grid_derivatives
 
 from . import tolerances
 from .allhits import _n_threads, build_bvh, check_patches
+from .grouping import REASONS as _REASONS
 from .kernel import KernelConfig
 from .patchset import PatchSet
 
@@ -858,6 +859,50 @@ class _Cast:
     ncross: np.ndarray = None   # (n,) int: crossings per ray
     faces: np.ndarray = None    # (n, MASSPROPS_MODEL_MAX_CROSSINGS) int: faces crossed, in order
     deepened: int = 0           # consistent rays re-cast by repair_config (Spans.deepened)
+    reasons: np.ndarray = None  # (len(grouping.REASONS),) int: the inconsistent rays' reasons
+
+
+def _reason_counts(s) -> np.ndarray:
+    """Inconsistent rays of a :class:`solidray.grouping.Spans` per reason, (len(REASONS),)
+    int, each ray counted once (by its first reason)."""
+    code = np.array([_REASONS.index(r) for r in s.reason], np.int64)
+    _, first = np.unique(np.asarray(s.inconsistent), return_index=True)
+    return np.bincount(code[first], minlength=len(_REASONS)).astype(np.int64)
+
+
+class InconsistentSolidError(ValueError):
+    """The rays cross a solid's surface inconsistently too often for it to bound a solid.
+
+    Raised by :func:`integrate_rays` (and so :func:`mass_properties`) when more of the
+    rays stay inconsistent, after every re-cast, than
+    ``tolerances.MASSPROPS_INCONSISTENT_MIN`` and ``MASSPROPS_INCONSISTENT_SHARE`` allow:
+    an open shell, inverted faces, a surface that crosses itself, or faces misread on
+    import, where the volume is not defined.  Attributes ``inconsistent``, ``rays`` and
+    ``reasons`` (dict reason -> rays).
+    """
+
+    def __init__(self, message, inconsistent=0, rays=0, reasons=None):
+        super().__init__(message)
+        self.inconsistent = inconsistent
+        self.rays = rays
+        self.reasons = dict(reasons or {})
+
+
+def _check_consistent(counts):
+    """Raise :class:`InconsistentSolidError` when the inconsistent rays so far are past
+    the limit of ``tolerances`` (see ``MASSPROPS_INCONSISTENT_SHARE``)."""
+    bad, rays = counts["inconsistent"], counts["rays"]
+    if bad <= max(tolerances.MASSPROPS_INCONSISTENT_MIN,
+                  tolerances.MASSPROPS_INCONSISTENT_SHARE * rays):
+        return
+    reasons = {r: int(c) for r, c in zip(_REASONS, counts["reasons"]) if c}
+    why = ", ".join(f"{r}: {c}" for r, c in reasons.items())
+    raise InconsistentSolidError(
+        f"{bad} of {rays} rays cross its surface inconsistently even when cast again "
+        f"deeper and from nudged origins ({why}): its patches do not bound a closed, "
+        f"outward-oriented solid (an open shell, inverted faces, a surface that crosses "
+        f"itself, or faces misread on import), so its mass properties are not defined",
+        bad, rays, reasons)
 
 
 def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
@@ -895,7 +940,7 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
                 rows = slice(se[0], se[1])
                 for f in ("T", "sig", "bad", "bounds", "ncross", "faces"):
                     getattr(out, f)[rows] = getattr(p, f)
-                return p.inconsistent, p.repaired, p.crossings, p.deepened
+                return p.inconsistent, p.repaired, p.crossings, p.deepened, p.reasons
 
             if nt > 1:
                 with ThreadPoolExecutor(min(nt, len(bounds))) as pool:
@@ -904,6 +949,7 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
                 counts = [one(se) for se in bounds]
             out.inconsistent, out.repaired, out.crossings, out.deepened = (
                 int(sum(c[k] for c in counts)) for k in range(4))
+            out.reasons = np.sum([c[4] for c in counts], axis=0)
             return out
         return cast1(a, b, nt)
 
@@ -928,7 +974,8 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
         return _Cast(T, sig, bad, bounds, int(np.unique(s.inconsistent).size), s.repaired,
                      len(cr), np.bincount(cr.ray, minlength=n).astype(np.int64),
                      _face_sequences(n, cr.ray, face_of[cr.patch],
-                                     tolerances.MASSPROPS_MODEL_MAX_CROSSINGS), s.deepened)
+                                     tolerances.MASSPROPS_MODEL_MAX_CROSSINGS), s.deepened,
+                     _reason_counts(s))
 
     return cast
 
@@ -1165,7 +1212,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
     Q_l, B_l, uni_l, sig_l = _Rows(cap), _Rows(cap), _Rows(cap), _Rows(cap)
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
-              "hidden": 0}
+              "hidden": 0, "reasons": np.zeros(len(_REASONS), np.int64)}
 
     corners = _Corners()
     top = max_level + 1
@@ -1200,6 +1247,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         counts["rays"] += a.shape[0] + new.shape[0]
         counts["inconsistent"] += res.inconsistent
         counts["repaired"] += res.repaired
+        if getattr(res, "reasons", None) is not None:
+            counts["reasons"] = counts["reasons"] + res.reasons
+        _check_consistent(counts)
         nc = getattr(res, "ncross", None)
         fs = getattr(res, "faces", None)
         if nc is None or fs is None:
@@ -1998,9 +2048,13 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
             def prog(rays, ratio, k=k, name=name):
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
-        frame, _, fit, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
-                                             threads, volume_only=volume_only,
-                                             max_rays=max_rays, progress=prog)
+        try:
+            frame, _, fit, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
+                                                 threads, volume_only=volume_only,
+                                                 max_rays=max_rays, progress=prog)
+        except InconsistentSolidError as e:
+            raise InconsistentSolidError(f"solid {name!r}: {e}", e.inconsistent, e.rays,
+                                         e.reasons) from None
         errors = dict(q.errors)
         errors["fit"] = fit
         if not q.converged:

@@ -286,6 +286,21 @@ MASSPROPS_UNMODELLED_LEVELS = 8
 #: B-spline patches).
 MASSPROPS_MAX_RAYS = 1_000_000
 
+#: A solid whose rays stay inconsistent (after the deeper re-cast and the nudged ones:
+#: grouping.spans' repair) more often than MASSPROPS_INCONSISTENT_MIN rays and this share
+#: of the rays cast so far does not bound a volume: mass_properties raises
+#: massprops.InconsistentSolidError instead of refining towards the inconsistent rays
+#: (each is charged its whole chord, so the quadrature chases them to the ray budget).
+#: Valid solids leave 0-3 of up to 1M rays inconsistent (the 16 models at 1e-6, the
+#: sweep of bench/sweep.py, the four files of shared/step at 1e-4, 25 more cadquery parts
+#: at 1e-4: session 11), a share of at most 3e-6.  Measured on bad ones (session 11): a
+#: self-intersecting cadquery sweep (a circle swept along a 3-D spline with isFrenet:
+#: OCCT's BRepCheck passes it), before this check, left 772k of 1.02M rays inconsistent
+#: (34 s, volume 2.2e-2 off); a unit cube of patches missing one face 950k of 1.04M; one
+#: with a face turned inside out 948k of 1.04M.
+MASSPROPS_INCONSISTENT_MIN = 100
+MASSPROPS_INCONSISTENT_SHARE = 1e-3
+
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
 #: miss entirely must not get a zero scale).
 MASSPROPS_MIN_VOLUME_REL = 1e-12

@@ -21,7 +21,8 @@ import pytest
 
 from solidray import cli, tolerances
 from solidray.cad_import import load_step
-from solidray.massprops import DIRECTION, integrate_rays, mass_properties, ray_frame
+from solidray.massprops import (DIRECTION, InconsistentSolidError, integrate_rays,
+                                mass_properties, ray_frame)
 
 from solids import bulged_cube, bulged_cube_volume, flip, torus
 
@@ -308,6 +309,38 @@ def test_bad_options(bad, cube_run):
         mass_properties(P, tolerance=bad)
     with pytest.raises(ValueError):
         mass_properties(P, density=bad)
+
+
+def _unit_cube():
+    from solids import cube
+    return cube()
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("open", "count does not return to zero"),      # a face missing: rays end inside
+    ("inverted", "count exceeds one"),              # a face turned inside out
+])
+def test_not_a_solid_is_refused(case, reason):
+    P = _unit_cube()
+    P = P[:-1] if case == "open" else np.concatenate([flip(P[:1]), P[1:]])
+    with pytest.raises(InconsistentSolidError) as exc:
+        mass_properties(P, 1e-4)
+    e = exc.value
+    assert isinstance(e, ValueError) and "\n" not in str(e)
+    assert reason in str(e) and e.reasons[reason] > 0
+    # refused once past the limit, not after chasing the bad rays to the ray budget
+    assert tolerances.MASSPROPS_INCONSISTENT_MIN < e.inconsistent <= e.rays
+    assert e.inconsistent > tolerances.MASSPROPS_INCONSISTENT_SHARE * e.rays
+    assert e.rays < 20_000
+    # the same patches, closed and outward: a volume, no inconsistent ray
+    p = mass_properties(_unit_cube(), 1e-4)
+    assert p.total.inconsistent_rays == 0 and abs(p.total.volume - 1.0) < 1e-4
+
+
+def test_self_intersecting_step_is_refused():
+    # OCCT's BRepCheck passes this sweep; its rays' crossing counts go negative
+    with pytest.raises(InconsistentSolidError, match="count goes negative"):
+        mass_properties(MODELS / "bad" / "self_intersecting.step", 1e-3)
 
 
 # ---------------------------------------------------------------------------------------
