@@ -28,12 +28,14 @@ sys.path.insert(0, str(ROOT))
 import cadquery as cq  # noqa: E402
 
 from solidray.cad_import import load_step  # noqa: E402
-from solidray.massprops import mass_properties, occt_reference, relative_errors  # noqa: E402
+from solidray.massprops import (InconsistentSolidError, mass_properties,  # noqa: E402
+                                occt_reference, relative_errors)
 
 
 def solids():
     """(name, cadquery shape) of the sweep: booleans, fillets, chamfers, thin walls,
-    sweeps, revolutions, a scaled sphere, a part far from the origin and tilted."""
+    sweeps, revolutions, a scaled sphere, a part far from the origin and tilted, and
+    (last) a self-crossing sweep that mass_properties must refuse."""
     wp = cq.Workplane
     helix = wp().parametricCurve(
         lambda t: (8 * math.cos(6 * math.pi * t), 8 * math.sin(6 * math.pi * t), 20 * t), N=200)
@@ -55,6 +57,39 @@ def solids():
                                .rarray(20, 15, 4, 3).slot2D(10, 3).cutThruAll())
     yield "ellipsoid", wp().sphere(5).val().transformGeometry(
         cq.Matrix([[3, 0, 0, 0], [0, 1.5, 0, 0], [0, 0, 1, 0]]))
+    # (session 11's hunt: tangent joins, a void, apexes, ruled and smooth lofts, counterbores,
+    # a gear, text, a cup, a thin tube, a groove, a hole tangent to a wall, two solids)
+    yield "capsule_tangent", wp().cylinder(20, 5).union(wp().sphere(5).translate((0, 0, 10)))
+    yield "cross_pipe", (wp().cylinder(40, 5).union(wp("YZ").cylinder(40, 5))
+                         .cut(wp().cylinder(40, 4)).cut(wp("YZ").cylinder(40, 4)))
+    yield "box_sphere_void", wp().box(30, 30, 30).cut(wp().sphere(8).translate((2, -1, 3)))
+    yield "revolve_270", (wp("XZ").spline([(2, 0), (6, 5), (4, 12), (7, 18)], includeCurrent=False)
+                          .lineTo(0, 18).lineTo(0, 0).close().revolve(270, (0, 0, 0), (0, 1, 0)))
+    yield "full_cone", cq.Solid.makeCone(10, 0, 25)
+    yield "loft_ruled", wp().rect(20, 20).workplane(offset=15).circle(8).loft(ruled=True)
+    yield "loft_smooth", (wp().rect(20, 12).workplane(offset=10).circle(8)
+                          .workplane(offset=10).ellipse(12, 5).workplane(offset=10)
+                          .polygon(5, 14).loft(ruled=False))
+    yield "cbore_csk_plate", (wp().box(60, 30, 10).faces(">Z").workplane().pushPoints([(-15, 0)])
+                              .cboreHole(5, 9, 4).faces(">Z").workplane().pushPoints([(15, 0)])
+                              .cskHole(5, 11, 90))
+    teeth = []
+    for i in range(40):
+        a0 = 2 * math.pi * i / 40
+        for da, r in ((0, 20), (0.25, 20), (0.35, 22.5), (0.65, 22.5), (0.75, 20)):
+            a = a0 + da * 2 * math.pi / 40
+            teeth.append((r * math.cos(a), r * math.sin(a)))
+    yield "gear40", wp().polyline(teeth).close().extrude(8).faces(">Z").workplane().hole(8)
+    yield "text", wp().text("CAD 42", 10, 3)
+    yield "cup_shell", wp().cylinder(30, 10).faces(">Z").shell(-1.0)
+    yield "thin_tube", wp().circle(10).circle(9.8).extrude(40)
+    yield "oring_groove", cq.Solid.makeCylinder(10, 20, cq.Vector(0, 0, -10)).cut(
+        cq.Solid.makeTorus(10, 1.5))
+    yield "hole_tangent_wall", wp().box(20, 20, 10).faces(">Z").workplane().center(5, 0).hole(10)
+    yield "two_disjoint", wp().box(10, 10, 10).union(wp().sphere(4).translate((30, 0, 0)))
+    # Refused, not measured: this sweep's face crosses itself (OCCT's BRepCheck passes it)
+    path = wp().spline([(0, 0, 0), (10, 5, 5), (20, -5, 12), (30, 0, 20)], includeCurrent=False)
+    yield "sweep_self_crossing", wp("YZ").circle(2).sweep(path, isFrenet=True)
 
 
 def main(argv=None) -> None:
@@ -81,7 +116,11 @@ def main(argv=None) -> None:
         path = out / f"{name}.step"
         cq.exporters.export(wp_of(shape), str(path))
         model = load_step(path)
-        mp = mass_properties(path, tol)
+        try:
+            mp = mass_properties(path, tol)
+        except InconsistentSolidError as e:
+            print(f"{name:18s} {len(model.patches):6d} refused: {str(e)[:120]}", flush=True)
+            continue
         sec = mp.seconds   # after its own import
         p = mp.total
         ref = occt_reference(model, None)[0][-1]
@@ -108,6 +147,8 @@ def main(argv=None) -> None:
 
 
 def wp_of(shape):
+    if hasattr(shape, "vals") and len(shape.vals()) > 1:
+        return cq.Workplane().add(cq.Compound.makeCompound(shape.vals()))
     return cq.Workplane().add(shape.val() if hasattr(shape, "val") else shape)
 
 
