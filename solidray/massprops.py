@@ -156,6 +156,12 @@ class RayFrame:
     t_start : float
     diag : float
         The box diagonal.
+    max_chord : float
+        The longest segment of any ray of the frame inside the control-point box, which
+        holds the solid: so no ray's spans add up to more.  A ray inside the box leaves
+        it through the nearer of each axis' two faces, so its segment is at most
+        ``min_i extent_i / |d_i|`` long (and at most ``t_hi - t_lo``); a thin plate's is
+        its thickness over the ray's cosine, not its box's extent along the rays.
     """
 
     center: np.ndarray
@@ -166,6 +172,7 @@ class RayFrame:
     t_hi: float
     t_start: float
     diag: float
+    max_chord: float = math.inf
 
     def origins(self, a, b):
         """(n, 3) float: ray origins for plane points ``a, b`` ((n,) float)."""
@@ -195,8 +202,13 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     lo = llo[:2] - pad
     hi = lhi[:2] + pad
     t_lo, t_hi = float(llo[2]), float(lhi[2])
+    # Longest chord of the box (see RayFrame.max_chord), rounded up by a few ulps
+    ext = hi3 - lo3
+    ad = np.abs(d)
+    slab = np.min(np.where(ad > 0.0, ext / np.where(ad > 0.0, ad, 1.0), np.inf))
+    max_chord = float(min(t_hi - t_lo, slab) * (1.0 + 8.0 * np.finfo(float).eps))
     return RayFrame(c, axes, lo, hi, t_lo, t_hi, t_lo - tolerances.MASSPROPS_START_REL * diag,
-                    diag)
+                    diag, max_chord)
 
 
 def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None,
@@ -1198,7 +1210,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     bare_level = tolerances.MASSPROPS_UNMODELLED_LEVELS - int(round(math.log2(max(nx, ny))))
     if max_rays is None:
         max_rays = tolerances.MASSPROPS_MAX_RAYS
-    chord = frame.t_hi - frame.t_lo
+    # No ray's spans add up to more than this (RayFrame.max_chord)
+    chord = min(frame.t_hi - frame.t_lo, frame.max_chord)
     # Per-ray bound for an inconsistent ray: its whole box chord, at |t| <= tmax (t about c)
     tmax = max(abs(frame.t_hi), abs(frame.t_lo))
 

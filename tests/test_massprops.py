@@ -200,6 +200,30 @@ def test_direction_is_generic():
     assert len({round(abs(x), 3) for x in d}) == 3     # no 45-degree diagonal plane
 
 
+@pytest.mark.parametrize("size", [(1.0, 1.0, 1.0), (100.0, 60.0, 0.01), (0.5, 40.0, 3.0)])
+def test_max_chord_bounds_every_ray_through_the_box(size):
+    from solids import cube
+    P = cube() * np.array(size)
+    frame = ray_frame(P)
+    # chords through the box of rays over the whole plane, by slabs (independent of it)
+    rng = np.random.default_rng(3)
+    a = rng.uniform(frame.lo[0], frame.hi[0], 200_000)
+    b = rng.uniform(frame.lo[1], frame.hi[1], 200_000)
+    o, d = frame.origins(a, b), frame.axes[2]
+    t0 = (np.zeros(3) - o) / d
+    t1 = (np.array(size) - o) / d
+    chord = np.clip(np.minimum(t0, t1).max(axis=1) * -1 + np.maximum(t0, t1).min(axis=1),
+                    0.0, None)
+    # (the slabs' t are ~|t_start| large: their difference carries that much round-off)
+    slack = 8 * np.finfo(float).eps * (abs(frame.t_start) + frame.t_hi - frame.t_lo)
+    assert chord.max() <= frame.max_chord + slack
+    assert frame.max_chord <= frame.t_hi - frame.t_lo
+    assert chord.max() >= 0.99 * frame.max_chord        # and it is the box's longest
+    if size[2] == 0.01:   # a thin plate: its thickness over the ray's cosine
+        assert frame.max_chord == pytest.approx(0.01 / abs(d[2]), rel=1e-12)
+        assert frame.t_hi - frame.t_lo > 1000 * frame.max_chord
+
+
 # ---------------------------------------------------------------------------------------
 # Raw patch solids against the divergence theorem
 
