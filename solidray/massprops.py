@@ -1516,11 +1516,33 @@ def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corners, top, kmul):
             gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
             keys = (gi * kmul + gj).reshape(ii.size, -1)
             pT = corners.T[corners.index(keys.ravel())].reshape(ii.size, -1, 3)
-            diff = np.abs(pT[:, :, None, :] - vT[ii][:, None, :, :]).min(axis=2)  # (i, 16, 3)
-            diff[seen[ii]] = 0.0
-            dT[st + ii] = diff.max(axis=1)
+            dT[st + ii] = _probe_differences(pT, np.ascontiguousarray(vT[ii]), seen[ii])
             hidden[st + ii] = True
     return hidden, dT
+
+
+@njit(cache=True, nogil=True)
+def _probe_differences(pT, vT, seen):
+    """(i, 3): per leaf and ray sum, the largest over its unseen probes ``pT`` (i, p, 3)
+    (``seen`` (i, p) False) of the smallest |difference| to a value ray ``vT`` (i, v, 3);
+    0 with none.  (Only subtractions, abs, min and max: the bits of the numpy broadcast it
+    replaces, without its (i, p, v, 3) temporary.)"""
+    n, npr, nv = pT.shape[0], pT.shape[1], vT.shape[1]
+    out = np.zeros((n, 3))
+    for i in range(n):
+        for q in range(npr):
+            if seen[i, q]:
+                continue
+            for c in range(3):
+                best = np.inf
+                x = pT[i, q, c]
+                for v in range(nv):
+                    dd = abs(x - vT[i, v, c])
+                    if dd < best:
+                        best = dd
+                if best > out[i, c]:
+                    out[i, c] = best
+    return out
 
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
