@@ -2092,9 +2092,6 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                                          e.reasons) from None
         errors = dict(q.errors)
         errors["fit"] = fit
-        if not q.converged:
-            warnings.append(f"{name}: the quadrature stopped at {q.rays} rays before its error "
-                            f"estimate met the tolerance")
         res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays,
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
@@ -2104,6 +2101,15 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         refs = {"volume": abs(res.volume), "center_of_mass": frame.diag, "inertia": imax}
         over = [k for k, ref in refs.items()
                 if not (volume_only and k != "volume") and ee[k] > tolerance * ref]
+        if not q.converged:
+            budget = tolerances.MASSPROPS_MAX_RAYS if max_rays is None else max_rays
+            ratio = {k: ee[k] / (tolerance * refs[k]) for k in over}
+            by = ", ".join(f"{k.replace('_', ' ')} {r:.0f}x" if r >= 10 else
+                           f"{k.replace('_', ' ')} {r:.2g}x" for k, r in ratio.items())
+            warnings.append(f"{name}: the quadrature stopped at the ray budget ({q.rays} rays "
+                            f"of max_rays {budget}) before its error estimate met the "
+                            f"tolerance" + (f" ({by} the tolerance)" if by else "")
+                            + "; raise max_rays (--max-rays) or the tolerance")
         if q.converged and over:
             msg = f"{name}: the error estimate of {', '.join(over)} exceeds the tolerance"
             share = max(ee["terms"]["fit"][k] / (tolerance * refs[k]) for k in over)

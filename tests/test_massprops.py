@@ -316,6 +316,12 @@ def test_fit_tolerance_follows_the_mass_tolerance():
     assert fit["volume"] <= 0.05 * 1e-6 * mp.total.volume
     old = mass_properties(coarse, 1e-6, max_rays=20_000).total.error_estimate["terms"]["fit"]
     assert old["inertia"] > 0.5 * 1e-6 * imax
+    # stopped by the budget: not converged, and the warning says by how much and what to do
+    assert not mp.total.converged
+    (w,) = [w for w in mp.warnings if "ray budget" in w]
+    ee, V = mp.total.error_estimate, mp.total.volume
+    assert f"volume {ee['volume'] / (1e-6 * V):.0f}x" in w and "max_rays 20000" in w
+    assert "--max-rays" in w
 
 
 def test_volume_only_is_cheaper(cube_run):
