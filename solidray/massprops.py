@@ -910,8 +910,8 @@ def _check_consistent(counts):
     reasons = {r: int(c) for r, c in zip(_REASONS, counts["reasons"]) if c}
     why = ", ".join(f"{r}: {c}" for r, c in reasons.items())
     raise InconsistentSolidError(
-        f"{bad} of {rays} rays cross its surface inconsistently even when cast again "
-        f"deeper and from nudged origins ({why}): its patches do not bound a closed, "
+        f"{bad} of {rays} rays cross its surface inconsistently even after re-casting "
+        f"({why}): its patches do not bound a closed, "
         f"outward-oriented solid (an open shell, inverted faces, a surface that crosses "
         f"itself, or faces misread on import), so its mass properties are not defined",
         bad, rays, reasons)
