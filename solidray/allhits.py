@@ -27,9 +27,11 @@ from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, slab_scalar
                            workspace)
 from .kernel._lanes import lane_workspace, search_pairs
 from .patchset import PatchSet
+from . import tolerances
 from .tolerances import UNIT_ROUNDOFF
 
-__all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "check_patches"]
+__all__ = ["Hits", "PatchSet", "Bvh", "build_bvh", "all_hits", "check_rays", "check_patches",
+           "check_range"]
 
 # BVH leaves hold at most this many patches: a leaf test is one slab test per patch.
 _LEAF_SIZE = 4
@@ -131,6 +133,67 @@ def check_patches(patches) -> np.ndarray:
         bad = int(np.argwhere(~np.isfinite(cp).all(axis=(1, 2, 3)))[0, 0])
         raise ValueError(f"patches contain NaN or inf (first in patch {bad})")
     return np.ascontiguousarray(cp)
+
+
+def _coordinate_range(cp):
+    """``(largest |coordinate|, smallest non-zero patch extent)`` of (P, 4, 4, 3) control
+    points (the extent: the largest side of a patch's control-point box; inf if none)."""
+    if cp.shape[0] == 0:
+        return 0.0, math.inf
+    flat = cp.reshape(cp.shape[0], 16, 3)
+    ext = (flat.max(axis=1) - flat.min(axis=1)).max(axis=1)
+    ext = ext[ext > 0.0]
+    return float(np.abs(flat).max()), (float(ext.min()) if ext.size else math.inf)
+
+
+def check_range(patches, origins) -> None:
+    """Refuse coordinates outside the float64 range the chip's host arithmetic needs
+    (``tolerances.COORDINATE_MAX``, ``PATCH_EXTENT_MIN``, ``COORDINATE_RANGE_MAX``).
+
+    Parameters
+    ----------
+    patches : PatchSet or (P, 4, 4, 3) float
+        Checked control points.
+    origins : (R, 3) float
+        Checked ray origins.
+
+    Raises
+    ------
+    ValueError
+        Saying which limit is passed, and by what.
+    """
+    if isinstance(patches, PatchSet):
+        big, small = patches.coordinate_range
+    else:
+        big, small = _coordinate_range(patches)
+    o_big = _max_abs(origins)
+    cmax = tolerances.COORDINATE_MAX
+    if big > cmax:
+        raise ValueError(f"a control point coordinate is {big:.3g}: beyond {cmax:.3g} "
+                         f"(2**480) the chip's frame arithmetic overflows; scale the model")
+    if o_big > cmax:
+        raise ValueError(f"a ray origin coordinate is {o_big:.3g}: beyond {cmax:.3g} "
+                         f"(2**480) the chip's frame arithmetic overflows")
+    if small < tolerances.PATCH_EXTENT_MIN:
+        raise ValueError(f"a patch is {small:.3g} across: below "
+                         f"{tolerances.PATCH_EXTENT_MIN:.3g} (2**-900) its fixed-point grid "
+                         f"unit overflows; scale the model")
+    if max(big, o_big) > tolerances.COORDINATE_RANGE_MAX * small:
+        raise ValueError(f"coordinates up to {max(big, o_big):.3g} against a patch "
+                         f"{small:.3g} across: a range over 2**900, where the chip's "
+                         f"fixed-point frame overflows")
+
+
+@njit(**JIT)
+def _max_abs(a):
+    """Largest |entry| of ``a (n, 3)`` (0 for none)."""
+    m = 0.0
+    for r in range(a.shape[0]):
+        for c in range(3):
+            v = abs(a[r, c])
+            if v > m:
+                m = v
+    return m
 
 
 def check_rays(origins, directions):
@@ -844,6 +907,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
         raise ValueError(f"config must be a KernelConfig, got {type(cfg).__name__}")
     cp = check_patches(patches)
     o, d = check_rays(origins, directions)
+    check_range(patches if isinstance(patches, PatchSet) else cp, o)
     if not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     tree = build_bvh(cp) if bvh is None else bvh

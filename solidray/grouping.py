@@ -666,10 +666,12 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
             ok, s0, s1, s2 = _lu_solve3(ux, vx, -dx, uy, vy, -dy, uz, vz, -dz, rx, ry, rz)
             if not ok:
                 break   # singular: no step, now or later
-            # Damp steps that leave the neighbourhood of the patch
+            # Damp steps that leave the neighbourhood of the patch: at most its parameter
+            # domain in u and v, and its size in t (a world length: a step of one unit
+            # was no damping on a 1e-3 mm patch and held back a 1e6 mm one)
             u1 = uu - _clip(s0, -1.0, 1.0)
             v1 = vv - _clip(s1, -1.0, 1.0)
-            t1 = tt - _clip(s2, -1.0, 1.0)
+            t1 = tt - _clip(s2, -size[p], size[p])
             if _same(u1, uu) and _same(v1, vv) and _same(t1, tt):
                 # a fixed point: the remaining steps would repeat this one, and the
                 # residual is the one just evaluated at (uu, vv, tt)
@@ -1096,7 +1098,7 @@ def _patch_boxes(cp, solid, n_solids):
 
 
 def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside_fn):
-    hits = all_hits(patches.control_points, o, d, cfg, bvh=bvh, threads=threads)
+    hits = all_hits(patches, o, d, cfg, bvh=bvh, threads=threads)
     cr = crossings_from_hits(hits, patches, o, d, face_contains=face_contains, refine=refine,
                              band=band)
     order = _lexsort3(cr.ray, cr.solid, cr.t)
@@ -1150,6 +1152,11 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
         raise ValueError("spans need the chip's all-intersections mode, not nearest")
     patches, face_contains, band = _source_parts(source)
     o, d = check_rays(origins, directions)
+    big = max(patches.coordinate_range[0], float(np.abs(o).max()) if o.size else 0.0)
+    if big > tolerances.SPANS_COORDINATE_MAX:
+        raise ValueError(f"a coordinate is {big:.3g}: beyond "
+                         f"{tolerances.SPANS_COORDINATE_MAX:.3g} (2**240) the crossings' "
+                         f"normals and Newton steps overflow; scale the model")
     if bvh is None:
         bvh = build_bvh(patches.control_points)
     _, lo, hi = patches.boxes   # each solid's control-point box

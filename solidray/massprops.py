@@ -2130,11 +2130,26 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                           DIRECTION.copy(), cfg, warnings, import_s, rcfg)
 
 
+def _check_scale(ps: PatchSet) -> None:
+    """Refuse a solid whose moments would leave float64's normal range
+    (``tolerances.MASSPROPS_LENGTH_MIN``, ``MASSPROPS_LENGTH_MAX``)."""
+    size, big = ps.length_scale, ps.coordinate_range[0]
+    lo, hi = tolerances.MASSPROPS_LENGTH_MIN, tolerances.MASSPROPS_LENGTH_MAX
+    if not lo <= size <= hi:
+        raise ValueError(f"the solid is {size:.3g} across: its moments (up to the fifth "
+                         f"power of its size) need a size in [{lo:.3g}, {hi:.3g}] "
+                         f"(2**-96 .. 2**96); scale the model")
+    if big > hi:
+        raise ValueError(f"a coordinate is {big:.3g}: the parallel-axis moments need "
+                         f"coordinates up to {hi:.3g} (2**96); move or scale the model")
+
+
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                       volume_only=False, max_rays=None, progress=None):
     """One solid's ray frame, caster, fit term (10,) and :class:`QuadratureResult`, as
     :func:`mass_properties` computes them (``src, ps, fit_of`` a part of :func:`_prepare`,
     ``cfg, rcfg`` the chip's and the repair casts' configurations)."""
+    _check_scale(ps)
     frame = ray_frame(ps.control_points)
     one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
     cast = _make_caster(one, cfg, refine, threads, rcfg)

@@ -81,6 +81,14 @@ class PatchSet:
         return tolerances.length_scale(self.control_points)
 
     @cached_property
+    def coordinate_range(self):
+        """``(largest |coordinate|, smallest non-zero patch extent)`` of the control points
+        (the extent: the largest side of a patch's control-point box; ``inf`` when every
+        patch is a point), computed once, for :func:`solidray.allhits.check_range`."""
+        from .allhits import _coordinate_range
+        return _coordinate_range(self.control_points)
+
+    @cached_property
     def boxes(self):
         """``(size (P,), lo (S, 3), hi (S, 3))``: each patch's control-point box diagonal
         and each solid's control-point box (:func:`solidray.grouping._patch_boxes`),

@@ -23,6 +23,39 @@ def gamma(n: int) -> float:
     return n * UNIT_ROUNDOFF / (1.0 - n * UNIT_ROUNDOFF)
 
 
+#: The float64 range the chip's host arithmetic stays in (``allhits.check_range``; bad
+#: input beyond it is refused, never turned into inf or NaN).  The frame changes and the
+#: rounding bounds multiply and sum coordinates (a 3-term dot product of squares is the
+#: largest), so no coordinate of a control point or a ray origin may exceed
+#: COORDINATE_MAX = 2**480 (~3e144): its square times 16 stays below 2**1000.  A patch's
+#: grid unit is 2**(L+G) over its extent (L+G <= 48) and a ray origin's grid coordinates
+#: are its distance times that unit, so a non-zero patch extent may not be below
+#: PATCH_EXTENT_MIN = 2**-900 (~1e-271), and the largest coordinate over the smallest
+#: non-zero extent may not exceed COORDINATE_RANGE_MAX = 2**900.  Measured before the
+#: check (session 11): a bulged unit patch scaled by 1e154 gave 1024 results per ray
+#: instead of 1 (a square overflowed); scaled by 1e-300, a NaN t_out (its grid unit was
+#: inf); a ray origin 1e300 from a unit patch, results with t_in 0 and t_out inf.
+COORDINATE_MAX = 2.0 ** 480
+PATCH_EXTENT_MIN = 2.0 ** -900
+COORDINATE_RANGE_MAX = 2.0 ** 900
+
+#: Largest |coordinate| :func:`solidray.grouping.spans` takes: its normals and Newton steps
+#: use products of four coordinates (|S_u x S_v|^2), so 2**240 (~1.8e72) keeps them below
+#: 2**960.  Measured before the check (session 11): a bulged cube scaled by 1e80 gave a ray
+#: through it no span and no inconsistent ray (a silent empty answer); 1e77 was still right.
+SPANS_COORDINATE_MAX = 2.0 ** 240
+
+#: Model sizes (box diagonal) and |coordinates| :func:`solidray.massprops.mass_properties`
+#: takes: its moments reach the fifth power of the size (inertia ~ V L^2), the
+#: parallel-axis shifts V |x|^2, and their error norms square those (L^10), so sizes in
+#: [2**-96, 2**96] (~1.3e-29 .. 7.9e28) and coordinates up to 2**96 keep every moment and
+#: norm a normal float64.  Measured before the check (session 11): a bulged cube scaled by
+#: 1e40 overflowed the inertia error's Frobenius norm (a RuntimeWarning, an inf estimate),
+#: by 1e140 its volume; by 1e-260 the volume underflowed to 0 (a NaN relative error).
+MASSPROPS_LENGTH_MIN = 2.0 ** -96
+MASSPROPS_LENGTH_MAX = 2.0 ** 96
+
+
 def length_scale(points) -> float:
     """Diagonal of the axis-aligned bounding box of ``points`` ((..., 3) float).
 

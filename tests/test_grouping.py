@@ -82,6 +82,34 @@ def test_100k_random_rays_zero_inconsistent(name):
         assert abs(L[r] - root_chord(P, o[r], d[r])) < 1e-9
 
 
+@pytest.mark.parametrize("scale", [1e-6, 1e6, 1e20])
+def test_spans_do_not_depend_on_the_scale(scale):
+    # Regression (session 11): Newton's t-step was clipped at 1 world unit, so on a part
+    # 1e6 across it crawled and failed where the chip's t was tens of units off along a
+    # grazing ray: 11 of these 20k rays came back inconsistent at 1e6 (0 at 1), and mass
+    # properties of the scaled cube left 3864 of 60k rays inconsistent
+    from solidray.massprops import ray_frame
+    rng = np.random.default_rng(0)
+    P = bulged_cube()
+    fr = ray_frame(P)
+    a = rng.uniform(fr.lo[0], fr.hi[0], 20_000)
+    b = rng.uniform(fr.lo[1], fr.hi[1], 20_000)
+    o = fr.origins(a, b)
+    d = np.broadcast_to(fr.axes[2], o.shape)
+    ref = spans(P, o, d, repair=False)
+    got = spans(P * scale, o * scale, d, repair=False)
+    assert ref.detected == 0 and got.detected == 0
+    assert np.array_equal(got.ray, ref.ray)
+    np.testing.assert_allclose(got.t_enter / scale, ref.t_enter, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.t_exit / scale, ref.t_exit, rtol=0, atol=1e-12)
+
+
+def test_spans_refuse_coordinates_beyond_their_range():
+    # (a bulged cube scaled by 1e80 gave a ray through it no span and no inconsistent ray)
+    with pytest.raises(ValueError, match="2\\*\\*240"):
+        spans(bulged_cube() * 1e80, [[0.3e80, 0.4e80, -2e80]], [[0.01, 0.02, 1.0]])
+
+
 def test_cube_chords_exact_and_rotated():
     rng = np.random.default_rng(4)
     o, d = random_rays(rng, 5000, np.full(3, 0.5), 0.9)

@@ -351,6 +351,16 @@ def test_bad_input_raises_valueerror():
         all_hits(P, [[np.inf, 0, 0]], d)
     with pytest.raises(ValueError, match="zero"):
         all_hits(P, o, [[0, 0, 0.0]])
+    # beyond the float64 range the host arithmetic needs (tolerances.COORDINATE_MAX ...):
+    # before the check these gave 1024 results per ray, a NaN t, an infinite t
+    with pytest.raises(ValueError, match="control point coordinate"):
+        all_hits(P * 1e154, np.array(o) * 1e154, d)
+    with pytest.raises(ValueError, match="across"):
+        all_hits(P * 1e-300, np.array(o) * 1e-300, d)
+    with pytest.raises(ValueError, match="ray origin coordinate"):
+        all_hits(P, [[0.5, 0.5, 1e300]], d)
+    h = all_hits(P * 1e144, np.array(o) * 1e144, d)     # inside the range: as at scale 1
+    assert len(h) == len(all_hits(P, o, d))
     with pytest.raises(ValueError, match="shape"):
         all_hits(P, [[0, 0]], [[0, 0]])
     with pytest.raises(ValueError, match="bits"):

@@ -367,6 +367,28 @@ def test_not_a_solid_is_refused(case, reason):
     assert p.total.inconsistent_rays == 0 and abs(p.total.volume - 1.0) < 1e-4
 
 
+@pytest.mark.parametrize("scale, words", [(1e40, "across"), (1e-40, "across"),
+                                          (1e80, "across")])
+def test_absurd_scales_are_refused(scale, words):
+    # its moments would overflow float64 (1e40: an inf inertia estimate before the check;
+    # 1e-260: a volume of 0) or, past 2**240, the crossings' normals (no span, silently)
+    with pytest.raises(ValueError, match=words):
+        mass_properties(bulged_cube() * scale, 1e-3)
+
+
+@pytest.mark.parametrize("scale", [1e-20, 1e20])
+def test_scaled_solid_is_the_same_solid(scale):
+    ref = mass_properties(bulged_cube(), 1e-3, max_rays=60_000)
+    got = mass_properties(bulged_cube() * scale, 1e-3, max_rays=60_000)
+    # (the same rays; the values agree to far within the estimate, not bit for bit: a
+    # model's acceptance test can flip on round-off; before Newton's t-step was scaled, at
+    # 1e6 3864 of the 60k rays were inconsistent and the volume 1.5e-4 off)
+    assert got.total.rays == ref.total.rays and got.total.inconsistent_rays == 0
+    assert got.total.volume / scale ** 3 == pytest.approx(ref.total.volume, rel=1e-7)
+    assert abs(got.total.volume / scale ** 3 - bulged_cube_volume(0.25)) <= (
+        got.total.error_estimate["volume"] / scale ** 3)
+
+
 def test_self_intersecting_step_is_refused():
     # OCCT's BRepCheck passes this sweep; its rays' crossing counts go negative
     with pytest.raises(InconsistentSolidError, match="count goes negative"):
