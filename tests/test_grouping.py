@@ -288,6 +288,38 @@ def test_cad_models_random_rays_consistent(name):
     assert np.all(s.t_exit > s.t_enter)
 
 
+@pytest.mark.parametrize("name", ["box_with_holes", "vase", "filleted_bracket"])
+def test_origins_inside_cad_solids_agree_with_occt(name):
+    # Rays from random points of the box, in random directions: a span holding t = 0
+    # says the origin is inside; OCCT's point classifier is the independent reference
+    # (session 11: 2400 origins over six models, random directions, no mismatch)
+    import os
+    import cadquery as cq
+    from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+    from OCP.gp import gp_Pnt
+    from OCP.TopAbs import TopAbs_IN, TopAbs_OUT
+    from solidray.cad_import import load_step
+    path = os.path.join(os.path.dirname(__file__), "..", "models", f"{name}.step")
+    m = load_step(path)
+    cp = m.patches.control_points.reshape(-1, 3)
+    lo, hi = cp.min(axis=0), cp.max(axis=0)
+    rng = np.random.default_rng(11)
+    o = lo + rng.uniform(size=(300, 3)) * (hi - lo)
+    s = spans(m, o, rng.normal(size=(300, 3)))
+    assert len(s.inconsistent) == 0
+    inside = np.zeros(len(o), bool)
+    inside[s.ray[(s.t_enter <= 0.0) & (s.t_exit >= 0.0)]] = True
+    cls = BRepClass3d_SolidClassifier(cq.importers.importStep(path).val().wrapped)
+    states = []
+    for p in o:
+        cls.Perform(gp_Pnt(*p), 1e-9)
+        states.append(cls.State())
+    states = np.array(states)
+    known = (states == TopAbs_IN) | (states == TopAbs_OUT)
+    assert known.sum() > 290 and 30 < inside.sum() < 290
+    assert np.array_equal(inside[known], (states == TopAbs_IN)[known])
+
+
 # ---------------------------------------------------------------------------------------
 # The compiled steps reproduce numpy's arithmetic (bench/grouping.py compares the whole
 # pipeline bit for bit with its numpy predecessor)
