@@ -219,3 +219,32 @@ def random_rotation(rng):
     if np.linalg.det(q) < 0:
         q[:, 0] = -q[:, 0]
     return q
+
+
+def revolution_moments(r, z, dz, w, theta0, theta1):
+    """Exact moments of a solid of revolution about the z axis: the region between the
+    axis and a profile curve r(s), z(s) in the (r, z) half-plane, turned from angle
+    theta0 to theta1 (x = r cos, y = r sin).
+
+    The region's integrals come from Green's theorem, ``int int r^a z^b dr dz =
+    int r^(a+1) / (a+1) z^b dz`` along the curve (the other sides of the region, on the
+    axis or at constant z, add nothing), sampled by the caller with a Gauss rule per
+    polynomial span of the curve (``w`` its weights, ``dz`` = z'(s)); the angle integrals
+    are in closed form.  Returns (V, first moments (3,), second moments (3, 3)) about the
+    origin.
+    """
+    def J(a, b):
+        return float(np.sum(w * r ** (a + 1) / (a + 1) * z ** b * dz))
+
+    t0, t1 = theta0, theta1
+    span = t1 - t0
+    c1 = np.sin(t1) - np.sin(t0)
+    s1 = np.cos(t0) - np.cos(t1)
+    cc = span / 2 + (np.sin(2 * t1) - np.sin(2 * t0)) / 4
+    ss = span / 2 - (np.sin(2 * t1) - np.sin(2 * t0)) / 4
+    cs = (np.sin(t1) ** 2 - np.sin(t0) ** 2) / 2
+    V = span * J(1, 0)
+    m1 = np.array([c1 * J(2, 0), s1 * J(2, 0), span * J(1, 1)])
+    xx, yy, zz = cc * J(3, 0), ss * J(3, 0), span * J(1, 2)
+    xy, xz, yz = cs * J(3, 0), c1 * J(2, 1), s1 * J(2, 1)
+    return V, m1, np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]])

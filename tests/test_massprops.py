@@ -389,6 +389,47 @@ def test_scaled_solid_is_the_same_solid(scale):
         got.total.error_estimate["volume"] / scale ** 3)
 
 
+def test_revolution_against_greens_theorem(tmp_path):
+    # A 270-degree revolution of a B-spline profile, against its exact moments (Green's
+    # theorem along the spline, tests/reference.py).  OCCT's own inertia is off by ~1e-6
+    # here (bench/sweep.py at 1e-6 showed solidray 9.6e-7 "off" OCCT, over its estimate;
+    # against the exact value it is 6.3e-8, the estimate 9.0e-7)
+    import cadquery as cq
+    from OCP.BRepAdaptor import BRepAdaptor_Curve
+    from OCP.gp import gp_Pnt, gp_Vec
+    from reference import revolution_moments
+    prof = (cq.Workplane("XZ").spline([(2, 0), (6, 5), (4, 12), (7, 18)],
+                                      includeCurrent=False)
+            .lineTo(0, 18).lineTo(0, 0).close())
+    path = tmp_path / "revolve_270.step"
+    cq.exporters.export(prof.revolve(270, (0, 0, 0), (0, 1, 0)), str(path))
+    (edge,) = [e for e in prof.val().Edges() if e.geomType() == "BSPLINE"]
+    curve = BRepAdaptor_Curve(edge.wrapped)
+    knots = [curve.BSpline().Knot(i) for i in range(1, curve.BSpline().NbKnots() + 1)]
+    gx, gw = np.polynomial.legendre.leggauss(20)
+    rows = []
+    for a, b in zip(knots[:-1], knots[1:]):
+        for x, w in zip(gx, gw):
+            p, v = gp_Pnt(), gp_Vec()
+            curve.D1(0.5 * (a + b) + 0.5 * (b - a) * x, p, v)
+            assert abs(p.Y()) < 1e-12                     # the profile is in y = 0
+            rows.append((p.X(), p.Z(), v.Z(), 0.5 * (b - a) * w))
+    r, z, dz, w = np.array(rows).T
+    # turned about +z from the profile's plane (theta 0 at +x) by 270 degrees
+    V, m1, m2 = revolution_moments(r, z, dz, w, 0.0, 1.5 * np.pi)
+    c = m1 / V
+    I = (np.trace(m2) * np.eye(3) - m2) - V * (c @ c * np.eye(3) - np.outer(c, c))
+    p = mass_properties(path, 1e-4).total
+    ee = p.error_estimate
+    lmax = np.abs(np.linalg.eigvalsh(I)).max()
+    diag = load_step(path).length_scale
+    errs = (abs(p.volume - V), np.linalg.norm(p.center_of_mass - c),
+            np.linalg.norm(p.inertia - I))
+    assert errs[0] <= ee["volume"] and errs[0] <= 1e-4 * V
+    assert errs[1] <= ee["center_of_mass"] and errs[1] <= 1e-4 * diag
+    assert errs[2] <= ee["inertia"] and errs[2] <= 1e-3 * lmax
+
+
 def test_self_intersecting_step_is_refused():
     # OCCT's BRepCheck passes this sweep; its rays' crossing counts go negative
     with pytest.raises(InconsistentSolidError, match="count goes negative"):
