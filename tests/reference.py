@@ -37,9 +37,18 @@ def evaluate(P, u, v):
     return S, Su, Sv
 
 
-def _mp_eval(P, u, v):
+def _mp_points(P):
+    """The 48 control points as mpmath numbers (float64 values are exact there)."""
+    return [[[mpmath.mpf(float(P[i, j, c])) for c in range(3)] for j in range(4)]
+            for i in range(4)]
+
+
+def _mp_eval(Pm, u, v):
+    """S, S_u, S_v at (u, v) in mpmath's working precision; ``Pm`` from :func:`_mp_points`.
+    (The binomials are the integers 1, 3, 3, 1, and each basis product is formed once per
+    (i, j): the same values to the working precision as the term-by-term sum.)"""
     def b(t):
-        return [mpmath.binomial(3, k) * t ** k * (1 - t) ** (3 - k) for k in range(4)]
+        return [(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3]
 
     def db(t):
         b2 = [(1 - t) ** 2, 2 * t * (1 - t), t ** 2]
@@ -51,11 +60,12 @@ def _mp_eval(P, u, v):
     Sv = [mpmath.mpf(0)] * 3
     for i in range(4):
         for j in range(4):
+            w, wu, wv = bu[i] * bv[j], dbu[i] * bv[j], bu[i] * dbv[j]
+            p = Pm[i][j]
             for c in range(3):
-                p = mpmath.mpf(float(P[i, j, c]))
-                S[c] += bu[i] * bv[j] * p
-                Su[c] += dbu[i] * bv[j] * p
-                Sv[c] += bu[i] * dbv[j] * p
+                S[c] += w * p[c]
+                Su[c] += wu * p[c]
+                Sv[c] += wv * p[c]
     return S, Su, Sv
 
 
@@ -81,18 +91,25 @@ def ray_patch_roots(P, o, d, seeds=24, slack=1e-9):
     v = vv.ravel().copy()
     S, _, _ = evaluate(P, u, v)
     t = (S - o) @ dn
+    # (a seed stops once its step is zero: Newton would only repeat it)
+    act = np.arange(u.size)
     for _ in range(60):
-        S, Su, Sv = evaluate(P, u, v)
-        F = S - o - t[:, None] * dn
+        if act.size == 0:
+            break
+        S, Su, Sv = evaluate(P, u[act], v[act])
+        F = S - o - t[act, None] * dn
         J = np.stack([Su, Sv, -np.broadcast_to(dn, Su.shape)], axis=-1)
         with np.errstate(all="ignore"):
             det = np.linalg.det(J)
             ok = np.abs(det) > 1e-300
-            delta = np.zeros((u.size, 3))
+            delta = np.zeros((act.size, 3))
             delta[ok] = np.linalg.solve(J[ok], F[ok][..., None])[..., 0]
-        u = np.clip(u - delta[:, 0], -0.5, 1.5)
-        v = np.clip(v - delta[:, 1], -0.5, 1.5)
-        t = t - delta[:, 2]
+        u1 = np.clip(u[act] - delta[:, 0], -0.5, 1.5)
+        v1 = np.clip(v[act] - delta[:, 1], -0.5, 1.5)
+        t1 = t[act] - delta[:, 2]
+        moved = (u1 != u[act]) | (v1 != v[act]) | (t1 != t[act])
+        u[act], v[act], t[act] = u1, v1, t1
+        act = act[moved]
     S, Su, Sv = evaluate(P, u, v)
     scale = max(np.abs(P).max(), np.abs(o).max(), 1.0)
     res = np.linalg.norm(S - o - t[:, None] * dn, axis=1)
@@ -139,8 +156,9 @@ def _refine(P, o, dn, u, v, t):
         om = [mpmath.mpf(float(c)) for c in o]
         dm = [mpmath.mpf(float(c)) for c in dn]
         tiny = mpmath.mpf(10) ** -40 * max(1.0, float(np.abs(P).max()), float(np.abs(o).max()))
+        Pm = _mp_points(P)
         for _ in range(30):
-            S, Su, Sv = _mp_eval(P, x[0], x[1])
+            S, Su, Sv = _mp_eval(Pm, x[0], x[1])
             F = [S[c] - om[c] - x[2] * dm[c] for c in range(3)]
             if max(abs(f) for f in F) < tiny:   # a root to the working precision
                 break
