@@ -6,6 +6,7 @@
     python bench/massprops.py --flatten-ab 3 [--tolerance 1e-6] [MODEL ...]
     python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL ...]
     python bench/massprops.py --leaf-errors FINE [--tolerance 1e-6] [MODEL ...]
+    python bench/massprops.py --unmodelled-groups [--tolerance 1e-6] [MODEL or FILE.step ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -35,6 +36,12 @@ the FINE run's leaves inside each leaf of the first as that leaf's reference val
 leaf kind (as ``--estimate-parts``) the leaves' volume errors, summed signed and absolute,
 against their estimates, and the leaves of largest error.  It is the measurement behind
 ``tolerances.MASSPROPS_UNMODELLED_LEVELS`` (``--leaf-errors 1e-7 bspline_block``).
+
+``--unmodelled-groups`` counts, over the cells a run tests that hold rays of several
+structures and that no kink or fold model fits, how many structure groups (signatures)
+their rays fall in, and for three-group cells the size of the smallest group: the
+measurement behind the README's thin-wall finding (``plate_many_holes`` at 1e-6; a
+100 x 0.01 mm disc, ``cq.Workplane().circle(50).extrude(0.01)``, at 1e-4).
 
 ``--depths`` is the measurement behind ``MASSPROPS_REFINED_DEPTH``: it records every ray
 of a full-depth (D = 21) run per model, casts those rays again with each shallow depth D
@@ -263,6 +270,36 @@ def leaf_errors(names, tol, fine, max_rays, threads, top=5):
                   f"{kind[k]}: error {err[k]:+.2e}, estimate {est[k]:.2e}", flush=True)
 
 
+def unmodelled_groups(names, tol, max_rays, threads):
+    """The ``--unmodelled-groups`` table (see the module's docstring)."""
+    import collections
+    print(f"tolerance {tol:g}; cells tested that no kink or fold model fits, by the number "
+          f"of structure groups of their rays (-1: holds an inconsistent ray)")
+    for name in names:
+        path = Path(name) if name.endswith((".step", ".stp")) else (
+            ROOT / "models" / REF["models"][name]["file"])
+        groups, smallest = collections.Counter(), collections.Counter()
+        correct = _mp._singular_corrections
+
+        def counting(ra, rb, T, sig, nc, faces, *rest):
+            out = correct(ra, rb, T, sig, nc, faces, *rest)
+            for k in np.flatnonzero(out[3] == 0):
+                u, c = np.unique(sig[k], return_counts=True)
+                groups[-1 if (u == -1).any() else len(u)] += 1
+                if len(u) == 3:
+                    smallest[int(c.min())] += 1
+            return out
+        _mp._singular_corrections = counting
+        try:
+            _, _, q = _mp._quadrature(path, tol, max_rays=max_rays, threads=threads)
+        finally:
+            _mp._singular_corrections = correct
+        print(f"{Path(name).stem:18s} {q.rays} rays, converged {q.converged}; groups: "
+              + ", ".join(f"{g}: {c}" for g, c in sorted(groups.items()))
+              + "; three-group cells by smallest group: "
+              + ", ".join(f"{g}: {c}" for g, c in sorted(smallest.items())[:6]), flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
@@ -280,6 +317,8 @@ def main(argv=None) -> None:
                     help="split each model's inertia estimate by leaf kind instead")
     ap.add_argument("--leaf-errors", type=float, default=None, metavar="FINE",
                     help="each leaf's actual error against a run at tolerance FINE instead")
+    ap.add_argument("--unmodelled-groups", action="store_true",
+                    help="count the structure groups of cells no model fits instead")
     args = ap.parse_args(argv)
     names = args.models or sorted(REF["models"])
     warm = load_step(ROOT / "models" / REF["models"]["cylinder"]["file"])
@@ -289,6 +328,9 @@ def main(argv=None) -> None:
         return
     if args.estimate_parts:
         estimate_parts(names, args.tolerance, args.max_rays, args.threads)
+        return
+    if args.unmodelled_groups:
+        unmodelled_groups(names, args.tolerance, args.max_rays, args.threads)
         return
     if args.leaf_errors is not None:
         leaf_errors(names, args.tolerance, args.leaf_errors, args.max_rays, args.threads)

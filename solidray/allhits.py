@@ -26,7 +26,7 @@ from .kernel import KernelConfig
 from .kernel._chip import (CALL, INLINE, JIT, grown, intersect_pair, slab_scalars, slab_widen,
                            workspace)
 from .kernel._lanes import lane_workspace, search_pairs
-from .patchset import PatchSet
+from .patchset import PatchSet, coordinate_extremes
 from . import tolerances
 from .tolerances import UNIT_ROUNDOFF
 
@@ -135,17 +135,6 @@ def check_patches(patches) -> np.ndarray:
     return np.ascontiguousarray(cp)
 
 
-def _coordinate_range(cp):
-    """``(largest |coordinate|, smallest non-zero patch extent)`` of (P, 4, 4, 3) control
-    points (the extent: the largest side of a patch's control-point box; inf if none)."""
-    if cp.shape[0] == 0:
-        return 0.0, math.inf
-    flat = cp.reshape(cp.shape[0], 16, 3)
-    ext = (flat.max(axis=1) - flat.min(axis=1)).max(axis=1)
-    ext = ext[ext > 0.0]
-    return float(np.abs(flat).max()), (float(ext.min()) if ext.size else math.inf)
-
-
 def check_range(patches, origins) -> None:
     """Refuse coordinates outside the float64 range the chip's host arithmetic needs
     (``tolerances.COORDINATE_MAX``, ``PATCH_EXTENT_MIN``, ``COORDINATE_RANGE_MAX``).
@@ -165,7 +154,7 @@ def check_range(patches, origins) -> None:
     if isinstance(patches, PatchSet):
         big, small = patches.coordinate_range
     else:
-        big, small = _coordinate_range(patches)
+        big, small = coordinate_extremes(patches)
     o_big = _max_abs(origins)
     cmax = tolerances.COORDINATE_MAX
     if big > cmax:

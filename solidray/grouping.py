@@ -37,7 +37,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from . import tolerances
-from .allhits import Hits, all_hits, build_bvh, check_rays
+from .allhits import Hits, _max_abs, all_hits, build_bvh, check_rays
 from .bezier import eval_patch_at, patch_derivatives
 from .kernel import KernelConfig
 from .kernel._chip import JIT
@@ -1152,7 +1152,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
         raise ValueError("spans need the chip's all-intersections mode, not nearest")
     patches, face_contains, band = _source_parts(source)
     o, d = check_rays(origins, directions)
-    big = max(patches.coordinate_range[0], float(np.abs(o).max()) if o.size else 0.0)
+    big = max(patches.coordinate_range[0], _max_abs(o))
     if big > tolerances.SPANS_COORDINATE_MAX:
         raise ValueError(f"a coordinate is {big:.3g}: beyond "
                          f"{tolerances.SPANS_COORDINATE_MAX:.3g} (2**240) the crossings' "

@@ -172,7 +172,7 @@ class RayFrame:
     t_hi: float
     t_start: float
     diag: float
-    max_chord: float = math.inf
+    max_chord: float
 
     def origins(self, a, b):
         """(n, 3) float: ray origins for plane points ``a, b`` ((n,) float)."""
@@ -206,7 +206,7 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     ext = hi3 - lo3
     ad = np.abs(d)
     slab = np.min(np.where(ad > 0.0, ext / np.where(ad > 0.0, ad, 1.0), np.inf))
-    max_chord = float(min(t_hi - t_lo, slab) * (1.0 + 8.0 * np.finfo(float).eps))
+    max_chord = float(min(t_hi - t_lo, slab * (1.0 + 8.0 * np.finfo(float).eps)))
     return RayFrame(c, axes, lo, hi, t_lo, t_hi, t_lo - tolerances.MASSPROPS_START_REL * diag,
                     diag, max_chord)
 
@@ -1210,8 +1210,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     bare_level = tolerances.MASSPROPS_UNMODELLED_LEVELS - int(round(math.log2(max(nx, ny))))
     if max_rays is None:
         max_rays = tolerances.MASSPROPS_MAX_RAYS
-    # No ray's spans add up to more than this (RayFrame.max_chord)
-    chord = min(frame.t_hi - frame.t_lo, frame.max_chord)
+    # No ray's spans add up to more than this
+    chord = frame.max_chord
     # Per-ray bound for an inconsistent ray: its whole box chord, at |t| <= tmax (t about c)
     tmax = max(abs(frame.t_hi), abs(frame.t_lo))
 

@@ -7,12 +7,26 @@ way its outward normal points, and trimming needs the map from the patch's own (
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
 from . import tolerances
+
+
+def coordinate_extremes(cp):
+    """``(largest |coordinate|, smallest non-zero patch extent)`` of (P, 4, 4, 3) control
+    points (the extent: the largest side of a patch's control-point box; inf if none).
+    (Over a (P, 3, 16) copy: numpy reduces the middle axes of (P, 16, 3) ~2x slower, 34
+    against 17 ms for 27k patches.)"""
+    if cp.shape[0] == 0:
+        return 0.0, math.inf
+    per = np.ascontiguousarray(cp.reshape(cp.shape[0], 16, 3).transpose(0, 2, 1))
+    ext = (per.max(axis=2) - per.min(axis=2)).max(axis=1)
+    ext = ext[ext > 0.0]
+    return float(np.abs(per).max()), (float(ext.min()) if ext.size else math.inf)
 
 
 @dataclass(frozen=True)
@@ -85,8 +99,7 @@ class PatchSet:
         """``(largest |coordinate|, smallest non-zero patch extent)`` of the control points
         (the extent: the largest side of a patch's control-point box; ``inf`` when every
         patch is a point), computed once, for :func:`solidray.allhits.check_range`."""
-        from .allhits import _coordinate_range
-        return _coordinate_range(self.control_points)
+        return coordinate_extremes(self.control_points)
 
     @cached_property
     def boxes(self):

@@ -325,8 +325,10 @@ MASSPROPS_MAX_RAYS = 1_000_000
 #: massprops.InconsistentSolidError instead of refining towards the inconsistent rays
 #: (each is charged its whole chord, so the quadrature chases them to the ray budget).
 #: Valid solids leave 0-3 of up to 1M rays inconsistent (session 11: the 16 models at
-#: 1e-6, the 28 valid solids of bench/sweep.py and 36 cadquery parts of a robustness hunt
-#: at 1e-4, the four files of shared/step at 1e-4 and 1e-6), a share of at most 3e-6.  Measured on bad ones (session 11): a
+#: 1e-6, ``python bench/massprops.py``; the 27 valid solids of ``python bench/sweep.py``
+#: at 1e-4 and 1e-6, the 'inc' column; the four files of shared/step at 1e-4 and 1e-6;
+#: 20 more cadquery parts of a scratch hunt at 1e-4), a share of at most 3e-6.
+#: Measured on bad ones (session 11): a
 #: self-intersecting cadquery sweep (a circle swept along a 3-D spline with isFrenet:
 #: OCCT's BRepCheck passes it), before this check, left 772k of 1.02M rays inconsistent
 #: (34 s, volume 2.2e-2 off); a unit cube of patches missing one face 950k of 1.04M; one
