@@ -32,8 +32,12 @@ is read from the STEP header entities and reported as ``Model.file_unit``.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import re
+import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -46,7 +50,7 @@ from .patchset import PatchSet
 from .tolerances import length_scale
 
 from OCP.BRep import BRep_Tool
-from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
+from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Curve2d, BRepAdaptor_Surface
 from OCP.BRepBndLib import BRepBndLib
 from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeSolid
 from OCP.BRepClass3d import BRepClass3d_SolidClassifier
@@ -146,6 +150,11 @@ class Solid:
         solid'``, ``'inside-out solid: orientation reversed'``).
     face_indices : (f,) int
         Indices into ``Model.faces``.
+    tolerance : float
+        Absolute fit tolerance (mm) of this solid's faces: the relative tolerance times
+        ``length_scale``, or the absolute one the import was given.
+    length_scale : float
+        The solid's own bounding-box diagonal (mm).
     """
 
     index: int
@@ -153,6 +162,8 @@ class Solid:
     path: str
     note: str
     face_indices: np.ndarray
+    tolerance: float = 0.0
+    length_scale: float = 1.0
 
 
 @dataclass
@@ -187,6 +198,11 @@ class Face:
     uv_scale : (2,) float
         Upper bounds of ``|dS/du|`` and ``|dS/dv|`` over the face (mm per parameter
         unit), from the patches' control nets; they map the trim band to (u, v).
+    edge_gap : float
+        Largest measured distance (mm) between a boundary edge's 3D curve and this face's
+        surface along the edge's pcurve (:func:`edge_gap`): how far the CAD model's own
+        faces miss their shared edges, which its edge tolerances allow and no fit can
+        remove.
     """
 
     index: int
@@ -200,6 +216,7 @@ class Face:
     patch_slice: slice
     grid: tuple = (1, 1)
     uv_scale: np.ndarray = field(default_factory=lambda: np.ones(2))
+    edge_gap: float = 0.0
 
 
 @dataclass
@@ -214,7 +231,9 @@ class Model:
     unit : str
         Always 'mm': lengths of the model after OCCT's conversion.
     tolerance : float
-        Absolute fit tolerance (mm) the faces were fitted to.
+        Absolute fit tolerance (mm): the largest of the solids' (``Solid.tolerance``; a
+        relative tolerance scales with each solid's own size, so a small part of a large
+        assembly is fitted as closely, relative to itself, as the large one).
     solids, faces : list
     patches : PatchSet
     warnings : list of str
@@ -223,7 +242,10 @@ class Model:
     seconds : float
         Wall time of the import.
     length_scale : float
-        Bounding-box diagonal (mm) the relative tolerances were scaled by.
+        Bounding-box diagonal (mm) of all solids.
+    relative_tolerance : float or None
+        The relative fit tolerance each solid was fitted to (of its own diagonal), or None
+        where the import was given an absolute tolerance.
     """
 
     path: str
@@ -236,6 +258,7 @@ class Model:
     warnings: list
     seconds: float
     length_scale: float = 1.0
+    relative_tolerance: float | None = None
     _occt_faces: list = field(default=None, repr=False, compare=False)
     _occt_solids: list = field(default=None, repr=False, compare=False)
     _trim: tuple = field(default=None, repr=False, compare=False)
@@ -266,8 +289,9 @@ class Model:
         u, v : (n,) float
             Face parameters, e.g. ``param_map`` applied to a hit's patch (s, t).
         band : float, optional
-            Boundary band in mm (default ``TRIM_BAND_FACTOR * tolerance``): points closer
-            than this to a loop (through the face's ``uv_scale``) count as inside.
+            Boundary band in mm (default ``TRIM_BAND_FACTOR`` times the fit tolerance of
+            each face's solid): points closer than this to a loop (through the face's
+            ``uv_scale``) count as inside.
 
         Returns
         -------
@@ -278,16 +302,38 @@ class Model:
         v = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
         if not (face_ids.shape == u.shape == v.shape):
             raise ValueError("face_ids, u and v must have the same length")
-        if band is None:
-            band = tolerances.TRIM_BAND_FACTOR * self.tolerance
         seg, face_bins, face_bin_ptr, bin_ptr, bin_seg, uv_scale = self.trim_arrays()
+        if band is None:
+            band = tolerances.TRIM_BAND_FACTOR * self._face_tolerances()
+        band = np.broadcast_to(np.asarray(band, float).reshape(-1, 1), uv_scale.shape)
         band_uv = np.zeros_like(uv_scale)
         ok = uv_scale > 0.0
-        band_uv[ok] = band / uv_scale[ok]
+        band_uv[ok] = band[ok] / uv_scale[ok]
         out = np.empty(face_ids.shape[0], dtype=np.bool_)
         contains_kernel(face_ids, u, v, seg, face_bins, face_bin_ptr, bin_ptr, bin_seg,
                         band_uv, out)
         return out
+
+    def _face_tolerances(self):
+        """(F,) float: per face, its solid's :meth:`edge_bands` (mm)."""
+        solid = np.array([f.solid for f in self.faces], np.int64)
+        return self.edge_bands()[solid] if solid.size else np.zeros(0)
+
+    def edge_bands(self):
+        """(S,) float: per solid, how far apart its faces may be at their edges (mm): its
+        fit tolerance, or the CAD model's own largest edge gap (``Face.edge_gap``) where
+        that is larger.  Trims and grouping widen each face's edges by it, so that a ray
+        through an edge meets both faces (and grouping merges the two) rather than
+        slipping between them."""
+        band = np.array([s.tolerance for s in self.solids], float)
+        for f in self.faces:
+            band[f.solid] = max(band[f.solid], f.edge_gap)
+        return band
+
+    @property
+    def edge_band(self) -> float:
+        """The largest of :meth:`edge_bands` (what grouping widens every edge by)."""
+        return float(self.edge_bands().max()) if self.solids else float(self.tolerance)
 
     # -- helpers -----------------------------------------------------------------------
     def patch_uv(self, patch_ids, s, t):
@@ -320,7 +366,8 @@ class Model:
         return self._occt_solids[index]
 
     def solid_model(self, index: int) -> "Model":
-        """A model holding only solid ``index`` (re-indexed from 0, same tolerance)."""
+        """A model holding only solid ``index`` (re-indexed from 0), with that solid's fit
+        tolerance and length scale."""
         sol = self.solids[index]
         faces, sets, occt = [], [], []
         start = 0
@@ -332,14 +379,16 @@ class Model:
                                  np.full(n, new_i, np.int64), p.sign, p.param_map))
             faces.append(Face(new_i, 0, f.surface_type, f.reversed, f.uv_bounds, f.loops,
                               f.fit_error, f.exact, slice(start, start + n), f.grid,
-                              f.uv_scale))
+                              f.uv_scale, f.edge_gap))
             if self._occt_faces is not None:
                 occt.append(self._occt_faces[int(fi)])
             start += n
-        solid = Solid(0, sol.name, sol.path, sol.note, np.arange(len(faces)))
-        return Model(self.path, self.file_unit, self.unit, self.tolerance, [solid], faces,
+        solid = Solid(0, sol.name, sol.path, sol.note, np.arange(len(faces)), sol.tolerance,
+                      sol.length_scale)
+        return Model(self.path, self.file_unit, self.unit, sol.tolerance, [solid], faces,
                      PatchSet.concatenate(sets), list(self.warnings), self.seconds,
-                     self.length_scale, occt if self._occt_faces is not None else None,
+                     sol.length_scale, self.relative_tolerance,
+                     occt if self._occt_faces is not None else None,
                      None if self._occt_solids is None else [self._occt_solids[index]])
 
     @property
@@ -347,12 +396,18 @@ class Model:
         """Largest measured fit error over all faces (mm)."""
         return max((f.fit_error for f in self.faces), default=0.0)
 
+    def _tolerance_text(self) -> str:
+        if self.relative_tolerance is None or len(self.solids) == 1:
+            return f"{self.tolerance:.3g} mm"
+        return (f"{self.relative_tolerance:.3g} of each solid's diagonal "
+                f"(largest {self.tolerance:.3g} mm)")
+
     def describe(self) -> str:
         """A few lines for people: units, solids, faces, patches, fit error, warnings."""
         lines = [f"{self.path}: lengths in {self.unit} (file unit: {self.file_unit}, "
                  f"converted by OCCT's reader)",
                  f"  {len(self.solids)} solid(s), {len(self.faces)} faces, "
-                 f"{len(self.patches)} patches; fit tolerance {self.tolerance:.3g} mm, "
+                 f"{len(self.patches)} patches; fit tolerance {self._tolerance_text()}, "
                  f"largest measured fit error {self.fit_error:.3g} mm; {self.seconds:.2f} s"]
         for s in self.solids:
             note = f"  ({s.note})" if s.note else ""
@@ -900,6 +955,8 @@ def face_loops(face, ad, chord_tol):
     loops : list of (n, 2) float
     gaps : float
         Largest (u, v) gap between consecutive edges, mapped to 3D (mm).
+    edge_gap : float
+        Largest :func:`edge_gap` of its edges (mm).
     """
     outer = BRepTools.OuterWire_s(face)
     wires = []
@@ -911,7 +968,7 @@ def face_loops(face, ad, chord_tol):
         else:
             wires.append(w)
         exp.Next()
-    loops, gap = [], 0.0
+    loops, gap, off = [], 0.0, 0.0
     surf = surface_evaluator(ad)
     for w in wires:
         pts = []
@@ -923,6 +980,7 @@ def face_loops(face, ad, chord_tol):
             if e.Orientation() == TopAbs_REVERSED:
                 t0, t1 = t1, t0
             seg = sample_pcurve(c2d, surf, t0, t1, chord_tol, c2d.GetType() == GeomAbs_Line)
+            off = max(off, edge_gap(e, c2d, surf))
             if pts:
                 gap = max(gap, float(np.linalg.norm(np.diff(surf(np.array([pts[-1], seg[0]])),
                                                             axis=0))))
@@ -935,7 +993,33 @@ def face_loops(face, ad, chord_tol):
             gap = max(gap, float(np.linalg.norm(np.diff(surf(arr[[-1, 0]]), axis=0))))
             arr = np.vstack([arr, arr[:1]])
         loops.append(arr)
-    return loops, gap
+    return loops, gap, off
+
+
+#: Points per edge at which :func:`edge_gap` compares the edge's 3D curve with the face
+#: (BRepCheck's own SameParameter test uses 23).
+EDGE_GAP_SAMPLES = 23
+
+
+def edge_gap(edge, c2d, surf) -> float:
+    """Largest distance (mm) between an edge's 3D curve C(t) and its face's surface at the
+    edge's pcurve, S(p(t)), over ``EDGE_GAP_SAMPLES`` equally spaced t (the edge being
+    SameParameter, as BRepCheck requires); an edge that is not gets its OCCT tolerance,
+    which bounds the distance, and a degenerate one (a pole) 0.
+
+    A CAD system may leave its faces apart by up to its edge tolerance (a sewn model's
+    1e-2 mm, say) and still call the solid closed: the solid is then only defined to
+    about that gap times its faces' area, which the mass properties must charge.
+    """
+    if BRep_Tool.Degenerated_s(edge):
+        return 0.0
+    if not BRep_Tool.SameParameter_s(edge):
+        return float(BRep_Tool.Tolerance_s(edge))
+    curve = BRepAdaptor_Curve(edge)
+    t = np.linspace(c2d.FirstParameter(), c2d.LastParameter(), EDGE_GAP_SAMPLES)
+    on_face = surf(_pcurve_points(c2d, t))
+    on_edge = np.array([curve.Value(x).Coord() for x in t.tolist()], dtype=np.float64)
+    return float(np.linalg.norm(on_face - on_edge, axis=1).max())
 
 
 def face_patches(face, tol, snap=None):
@@ -953,13 +1037,14 @@ def face_patches(face, tol, snap=None):
     -------
     dict with keys ``surface_type`` (str), ``bounds`` (4,), ``loops`` (list of (n, 2)),
     ``cp`` (nu, nv, 4, 4, 3), ``ug`` (nu+1,), ``vg`` (nv+1,), ``fit_error`` (float),
-    ``exact`` (bool), ``converged`` (bool), ``loop_gap`` (float, mm).
+    ``exact`` (bool), ``converged`` (bool), ``loop_gap`` (float, mm), ``edge_gap``
+    (float, mm).
     """
     if snap is None:
         snap = tolerances.SEAM_SNAP_FRACTION * tol
     ad = BRepAdaptor_Surface(face, False)
     typ = SURFACE_TYPES.get(ad.GetType(), "other")
-    loops, gap = face_loops(face, ad, tolerances.TRIM_CHORD_FRACTION * tol)
+    loops, gap, off = face_loops(face, ad, tolerances.TRIM_CHORD_FRACTION * tol)
     bounds = face_uv_bounds(face, ad, loops)
     if not np.all(np.isfinite(bounds)) or any(Precision.IsInfinite_s(float(b)) for b in bounds) or \
             bounds[1] <= bounds[0] or bounds[3] <= bounds[2]:
@@ -987,7 +1072,8 @@ def face_patches(face, tol, snap=None):
     cp, ug, vg = flatten_grid(cp, ug, vg)
     snap_patch_grid(cp, snap)
     return dict(surface_type=typ, bounds=bounds, loops=loops, cp=cp, ug=ug, vg=vg,
-                fit_error=err, exact=exact, converged=converged, loop_gap=gap)
+                fit_error=err, exact=exact, converged=converged, loop_gap=gap,
+                edge_gap=off)
 
 
 # --------------------------------------------------------------------------------------
@@ -1289,13 +1375,51 @@ def _inside_out(solid) -> bool:
     return cls.State() == TopAbs_IN
 
 
-def read_step(path: str):
+#: Distinct lines of OCCT's console output kept as warnings (the rest are counted).
+_OCCT_MESSAGES_KEPT = 5
+
+
+@contextlib.contextmanager
+def _occt_console(messages):
+    """Capture what OCCT prints on the process's stdout (file descriptor 1) while the
+    block runs, and append its distinct lines to ``messages``: OCCT's STEP reader reports
+    a file's defects there (``*** ERR StepReaderData : Unresolved Reference ***``), where
+    they would corrupt ``solidray massprops --json``."""
+    sys.stdout.flush()
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        saved = os.dup(1)
+        try:
+            os.dup2(tmp.fileno(), 1)
+            yield
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace")
+    lines = []
+    for line in text.splitlines():
+        line = _one_line(re.sub(r"\x1b\[[0-9;]*m", "", line)).strip(" *")
+        if line and line not in lines:
+            lines.append(line)
+    messages.extend(lines[:_OCCT_MESSAGES_KEPT])
+    if len(lines) > _OCCT_MESSAGES_KEPT:
+        messages.append(f"... and {len(lines) - _OCCT_MESSAGES_KEPT} more OCCT messages")
+
+
+def read_step(path: str, messages=None):
     """OCCT reading of ``path`` into an XCAF document.
+
+    ``messages`` (a list), if given, receives the lines OCCT prints while reading
+    (:func:`_occt_console`); else they go to stdout as OCCT writes them.
 
     Returns
     -------
     (shape tool, free shape labels, file units (list of str), document)
     """
+    if messages is not None:
+        with _occt_console(messages):
+            return read_step(path)
     doc = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
     # the document works in mm: OCCT scales the file's unit to it on transfer
     XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 1.0, UnitsMethods_LengthUnit_Millimeter)
@@ -1332,8 +1456,10 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     ----------
     path : str or os.PathLike
     tolerance : float, optional
-        Absolute fit tolerance in mm.  Default: ``relative_tolerance * length scale``
-        (bounding-box diagonal of all solids).
+        Absolute fit tolerance in mm, for every solid.  Default: per solid,
+        ``relative_tolerance`` times the solid's own bounding-box diagonal (mass
+        properties are relative to each solid, so a 10 mm screw in a 5 m assembly is fitted
+        to 1e-8 of 10 mm, not of 5 m).
     relative_tolerance : float
 
     Returns
@@ -1351,7 +1477,9 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     check_step_file(path)
     warnings = []
     try:
-        st, roots, units, _doc = read_step(path)
+        occt = []
+        st, roots, units, _doc = read_step(path, occt)
+        warnings += [f"OCCT's reader: {m}" for m in occt]
         items = collect_solids(st, roots, warnings)
     except CadImportError:
         raise
@@ -1372,12 +1500,16 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         raise CadImportError(f"{path}: no closed solid in the file ({_one_line(what)})")
 
     scale = length_scale(_bbox_corners([it.shape for it in good]))
-    tol = float(tolerance) if tolerance is not None else float(relative_tolerance * scale)
-    if not (tol > 0.0 and math.isfinite(tol)):
-        raise CadImportError(f"{path}: fit tolerance must be positive, got {tol}")
+    rel = None if tolerance is not None else float(relative_tolerance)
+    for t in ([float(tolerance)] if tolerance is not None else [rel * scale]):
+        if not (t > 0.0 and math.isfinite(t)):
+            raise CadImportError(f"{path}: fit tolerance must be positive, got {t}")
 
     solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
     for it in good:
+        # Compute this solid's fit tolerance: relative to its own size
+        own_scale = length_scale(_bbox_corners([it.shape]))
+        tol = float(tolerance) if tolerance is not None else rel * own_scale
         try:
             conv = _convert_solid(it, tol)
         except Exception as exc:
@@ -1390,6 +1522,7 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
             it.note = "; ".join(n for n in (it.note, "inside-out solid: orientation reversed")
                                 if n)
         start = sum(len(p) for p in sets)
+        gaps = 0.0
         for k, (fd, face, sign) in enumerate(conv["faces"]):
             cp, ug, vg = fd["cp"], fd["ug"], fd["vg"]
             nu, nv = cp.shape[:2]
@@ -1406,7 +1539,8 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
                                  np.full(n, sign, np.int8), pm))
             faces.append(Face(f_index, s_index, fd["surface_type"], fd["reversed"],
                               fd["bounds"], fd["loops"], fd["fit_error"], fd["exact"],
-                              slice(start, start + n), (nu, nv), net_uv_scale(cpf, pm)))
+                              slice(start, start + n), (nu, nv), net_uv_scale(cpf, pm),
+                              fd["edge_gap"]))
             occt_faces.append(face)
             start += n
             if not fd["converged"]:
@@ -1417,16 +1551,23 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
             if fd["loop_gap"] > tol:
                 warnings.append(f"{it.path}: face {f_index} trim loop has a gap of "
                                 f"{fd['loop_gap']:.3g} mm between edges")
+            gaps = max(gaps, fd["edge_gap"])
+        if gaps > tol:
+            # (once per solid: a sewn model has such gaps at many faces)
+            warnings.append(f"{it.path}: its faces lie up to {gaps:.3g} mm off their shared "
+                            f"edges (within the CAD model's edge tolerances; the mass "
+                            f"properties' 'gaps' error term charges it)")
         solids.append(Solid(s_index, it.name, it.path, it.note,
-                            np.arange(first, len(faces))))
+                            np.arange(first, len(faces)), tol, own_scale))
         occt_solids.append(it.shape)
     if not solids:
         raise CadImportError(f"{path}: no solid could be converted "
                              f"({_one_line('; '.join(warnings))})")
-    return Model(path=path, file_unit=file_unit, unit="mm", tolerance=tol, solids=solids,
-                 faces=faces, patches=PatchSet.concatenate(sets), warnings=warnings,
+    return Model(path=path, file_unit=file_unit, unit="mm",
+                 tolerance=max(s.tolerance for s in solids), solids=solids, faces=faces,
+                 patches=PatchSet.concatenate(sets), warnings=warnings,
                  seconds=time.perf_counter() - t_start, length_scale=scale,
-                 _occt_faces=occt_faces, _occt_solids=occt_solids)
+                 relative_tolerance=rel, _occt_faces=occt_faces, _occt_solids=occt_solids)
 
 
 def _convert_solid(item, tol):

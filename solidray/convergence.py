@@ -57,7 +57,8 @@ def _fitted(model, tol, cache):
     from .cad_import import load_step
     rel = tolerances.fit_tolerance_rel(tol)
     path = getattr(model, "path", None)
-    if path is None or math.isclose(model.tolerance, rel * model.length_scale, rel_tol=1e-9):
+    if path is None or (getattr(model, "relative_tolerance", None) is not None
+                        and math.isclose(model.relative_tolerance, rel, rel_tol=1e-9)):
         return model
     if rel not in cache:
         full = load_step(path, relative_tolerance=rel)

@@ -620,12 +620,13 @@ def _intersections(ray, patch, u0, u1, v0, v1, t_in, t_out):
 
 
 @njit(**_JIT)
-def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterations,
-            residual_rel, band, step_stop):
+def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterations,
+            residual_rel, roundoff, band, step_stop):
     """Newton on S(u, v) - o - t d = 0 from the chip's averages, in place.
 
-    Where it converges (residual at most ``residual_rel`` of the patch's size, (u, v)
-    within 1 of the domain's centre) the root replaces the averages and widens the
+    Where it converges (residual at most ``residual_rel`` of the patch's size plus its
+    round-off, ``roundoff`` times ``mag + |o|_inf + |t|``; (u, v) within 1 of the domain's
+    centre) the root replaces the averages and widens the
     intersection's t-interval by ``band`` around it; a converged root off the domain by
     more than ``band`` (in world distance) drops the intersection (``keep``): the ray only
     passed through the chip's padding, which is what lets a crack show.  Elsewhere
@@ -637,6 +638,8 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
     cp : (P, 4, 4, 3) float
     size : (P,) float
         Diagonal of each patch's control-point box.
+    mag : (P,) float
+        Each patch's largest |control-point coordinate| (``PatchSet.magnitude``).
     patch, ray : (m,) int
         Of each intersection.
     o, d : (R, 3) float
@@ -649,7 +652,7 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
         Set where Newton converged.
     iterations : int
         At most this many steps...
-    residual_rel, band : float
+    residual_rel, roundoff, band : float
     step_stop : float
         ...stopping after a step below this in u and v (and in t, relative to the patch's
         size).
@@ -684,7 +687,8 @@ def _polish(cp, size, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterati
         if np.isnan(res):
             sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
             res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
-        if not (np.isfinite(res) and res <= residual_rel * size[p]
+        floor = roundoff * (mag[p] + max(abs(ox), abs(oy), abs(oz)) + abs(tt))
+        if not (np.isfinite(res) and res <= residual_rel * size[p] + floor
                 and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
             u[k] = _clip(u[k], 0.0, 1.0)
             v[k] = _clip(v[k], 0.0, 1.0)
@@ -973,12 +977,15 @@ def _source_parts(source):
 
     The edge band is how far apart neighbouring patches may be: round-off
     (``EDGE_BAND_REL`` of the length scale) for patch sets, the fit tolerance for a model
-    imported from CAD, whose faces are fitted independently.
+    imported from CAD, whose faces are fitted independently (or the CAD model's own gaps
+    at its edges where larger: ``Model.edge_band``).
     """
     if isinstance(source, PatchSet):
         ps, fc, tol = source, None, 0.0
     elif hasattr(source, "patches") and isinstance(source.patches, PatchSet):
-        ps, fc, tol = source.patches, getattr(source, "face_contains", None), float(getattr(source, "tolerance", 0.0) or 0.0)
+        ps, fc = source.patches, getattr(source, "face_contains", None)
+        tol = float(getattr(source, "edge_band", None) or getattr(source, "tolerance", 0.0)
+                    or 0.0)
     else:
         ps, fc, tol = PatchSet.from_patches(source), None, 0.0
     band = max(tol, tolerances.EDGE_BAND_REL * ps.length_scale)
@@ -1024,9 +1031,9 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     done = np.zeros(first.shape[0], bool)
     if refine:
         size = patches.boxes[0]
-        _polish(cp_all, size, i_patch, i_ray, o, d, iu, iv, it, t_lo, t_hi, keep, done,
-                tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL, float(band),
-                tolerances.NEWTON_STEP_STOP)
+        _polish(cp_all, size, patches.magnitude, i_patch, i_ray, o, d, iu, iv, it, t_lo,
+                t_hi, keep, done, tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL,
+                tolerances.NEWTON_ROUNDOFF, float(band), tolerances.NEWTON_STEP_STOP)
     # Step 2: trimming
     face = patches.face[i_patch]
     trimmed = face >= 0

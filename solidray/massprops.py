@@ -81,7 +81,11 @@ Newton replaces the chip's t by the float64 root, so these two are reported for
 information and the ``newton`` term (the root's measured residual over ``|n . d|``) counts
 instead; a crossing whose Newton did not converge counts its half-bracket.  ``fit``: the
 CAD-to-bicubic fit, sum over faces of area x measured fit error (x the face's distance
-from ``c`` for higher moments).  ``inconsistent``: rays that grouping could not resolve are
+from ``c`` for higher moments).  ``gaps``: the CAD model's own gaps at its edges, which
+its edge tolerances allow (a sewn model's faces may miss their shared edges by 1e-2 mm):
+the solid is only defined to that, so each face is charged its area x the largest
+measured distance of its edges' 3D curves from it (``Face.edge_gap``; ~1e-13 mm on
+well-made parts).  ``inconsistent``: rays that grouping could not resolve are
 integrated as empty and charged their full box chord.  The ``total`` is the sum of the
 terms that count.
 
@@ -112,10 +116,9 @@ from .grouping import REASONS as _REASONS
 from .kernel import KernelConfig
 from .patchset import PatchSet
 
-__all__ = ["DIRECTION", "MassProperties", "SolidProperties", "mass_properties",
-           "ray_frame", "integrate_rays", "kernel_config", "repair_config",
-           "moments_to_properties",
-           "add_arguments", "run"]
+__all__ = ["DIRECTION", "EmptySolidError", "InconsistentSolidError", "MassProperties",
+           "SolidProperties", "mass_properties", "ray_frame", "integrate_rays",
+           "kernel_config", "repair_config", "moments_to_properties", "add_arguments", "run"]
 
 #: The ray direction: (pi/10, e/10, 1) normalized.  Its components are irrational-ish and
 #: pairwise different, so it is not along an axis, an axis plane or a 45-degree diagonal.
@@ -304,13 +307,15 @@ def _face_sequences(n_rays, ray, face, maxc):
 
 @njit(cache=True, nogil=True)
 def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, newton_rel,
-                     cos_floor):
+                     roundoff, cos_floor):
     """Per crossing: (fixed point, result size, newton) bounds on its t error.
 
     fixed point: ``2**-(bits+1)`` of the patch box's largest side over ``|n . d|``;
     result size: half the certified bracket ``t_hi - t_lo``; newton: the float64
-    residual ``|S(u, v) - o - t d|`` over ``|n . d|`` where it is below ``newton_rel`` of
-    the patch size (converged), else the half bracket.  Each is capped by the half
+    residual ``|S(u, v) - o - t d|`` plus its own round-off (``roundoff`` times
+    ``M + |o|_inf + |t|``, M the patch's largest |coordinate|) over ``|n . d|`` where it is
+    below ``newton_rel`` of the patch size plus that round-off (converged, the test of
+    :func:`solidray.grouping._polish`), else the half bracket.  Each is capped by the half
     bracket plus the residual, since the bracket certifies where the root is.
     """
     n = patch.shape[0]
@@ -332,6 +337,7 @@ def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, ne
         bv[3] = q ** 3
         res2 = 0.0
         big = 0.0
+        mag = 0.0
         for c in range(3):
             x = 0.0
             lo = cp[p, 0, 0, c]
@@ -343,6 +349,7 @@ def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, ne
                     lo = min(lo, w)
                     hi = max(hi, w)
             big = max(big, hi - lo)
+            mag = max(mag, abs(lo), abs(hi))
             e = x - o[r, c] - t[k] * d[r, c]
             res2 += e * e
         res = math.sqrt(res2)
@@ -352,11 +359,10 @@ def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, ne
         cap = half + res
         out[k, 0] = min(math.ldexp(big, -(bits + 1)) / cosv, cap)
         out[k, 1] = half
-        if res <= newton_rel * big:
-            # float64 rounding of the residual itself: a few ulps of the coordinates
-            ulp = 8.0 * 1.1102230246251565e-16 * (abs(o[r, 0]) + abs(o[r, 1]) + abs(o[r, 2])
-                                                  + abs(t[k]))
-            out[k, 2] = min((res + ulp) / cosv, cap)
+        # float64 rounding of the residual itself (tolerances.NEWTON_ROUNDOFF)
+        floor = roundoff * (mag + max(abs(o[r, 0]), abs(o[r, 1]), abs(o[r, 2])) + abs(t[k]))
+        if res <= newton_rel * big + floor:
+            out[k, 2] = min((res + floor) / cosv, cap)
         else:
             out[k, 2] = cap
     return out
@@ -886,10 +892,11 @@ class InconsistentSolidError(ValueError):
     """The rays cross a solid's surface inconsistently too often for it to bound a solid.
 
     Raised by :func:`integrate_rays` (and so :func:`mass_properties`) when more of the
-    rays stay inconsistent, after every re-cast, than
-    ``tolerances.MASSPROPS_INCONSISTENT_MIN`` and ``MASSPROPS_INCONSISTENT_SHARE`` allow:
+    rays stay inconsistent, after every re-cast, than ``tolerances.MASSPROPS_INCONSISTENT_MIN``
+    and they stand for more of the projection plane than ``MASSPROPS_INCONSISTENT_AREA``:
     an open shell, inverted faces, a surface that crosses itself, or faces misread on
-    import, where the volume is not defined.  Attributes ``inconsistent``, ``rays`` and
+    import, where the volume is not defined.  (Rays that slip through gaps at edges are
+    confined to thin bands, charged in the estimate and only warned about.)  Attributes ``inconsistent``, ``rays`` and
     ``reasons`` (dict reason -> rays).
     """
 
@@ -900,12 +907,25 @@ class InconsistentSolidError(ValueError):
         self.reasons = dict(reasons or {})
 
 
+class EmptySolidError(ValueError):
+    """The first pass of rays finds no volume inside a solid's box.
+
+    Raised by :func:`integrate_rays` (and so :func:`mass_properties`) when the coarse
+    pass's volume is at most ``tolerances.MASSPROPS_MIN_VOLUME_REL`` of the box: a shell
+    of coincident faces, a sheet, or a solid so thin along every ray that none of the
+    first ~2900 rays sees its inside.  Its relative tolerance would be relative to
+    nothing, and refining chased the floor to the ray budget.
+    """
+
+
 def _check_consistent(counts):
-    """Raise :class:`InconsistentSolidError` when the inconsistent rays so far are past
-    the limit of ``tolerances`` (see ``MASSPROPS_INCONSISTENT_SHARE``)."""
+    """Raise :class:`InconsistentSolidError` when the inconsistent rays so far are more
+    than ``tolerances.MASSPROPS_INCONSISTENT_MIN`` and stand for more than
+    ``MASSPROPS_INCONSISTENT_AREA`` of the projection plane (their rule weights, summed
+    over every cell evaluated)."""
     bad, rays = counts["inconsistent"], counts["rays"]
-    if bad <= max(tolerances.MASSPROPS_INCONSISTENT_MIN,
-                  tolerances.MASSPROPS_INCONSISTENT_SHARE * rays):
+    if (bad <= tolerances.MASSPROPS_INCONSISTENT_MIN or counts["bad_area"]
+            <= tolerances.MASSPROPS_INCONSISTENT_AREA * counts["plane_area"]):
         return
     reasons = {r: int(c) for r, c in zip(_REASONS, counts["reasons"]) if c}
     why = ", ".join(f"{r}: {c}" for r, c in reasons.items())
@@ -981,7 +1001,7 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
         o_used = o + s.nudge
         err = _crossing_errors(cp, cr.patch, cr.u, cr.v, cr.t, cr.t_lo, cr.t_hi, cr.normal,
                                o_used, np.ascontiguousarray(dd), cr.ray, config.bits,
-                               newton_rel, cos_floor)
+                               newton_rel, tolerances.NEWTON_ROUNDOFF, cos_floor)
         bounds = _ray_bounds(n, cr.ray, cr.t, err, shift)
         return _Cast(T, sig, bad, bounds, int(np.unique(s.inconsistent).size), s.repaired,
                      len(cr), np.bincount(cr.ray, minlength=n).astype(np.int64),
@@ -1225,7 +1245,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     gq, gqw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
     Q_l, B_l, uni_l, sig_l = _Rows(cap), _Rows(cap), _Rows(cap), _Rows(cap)
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
-              "hidden": 0, "reasons": np.zeros(len(_REASONS), np.int64)}
+              "hidden": 0, "reasons": np.zeros(len(_REASONS), np.int64),
+              "bad_area": 0.0, "plane_area": float(span[0] * span[1])}
 
     corners = _Corners()
     top = max_level + 1
@@ -1262,7 +1283,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         counts["repaired"] += res.repaired
         if getattr(res, "reasons", None) is not None:
             counts["reasons"] = counts["reasons"] + res.reasons
-        _check_consistent(counts)
         nc = getattr(res, "ncross", None)
         fs = getattr(res, "faces", None)
         if nc is None or fs is None:
@@ -1270,6 +1290,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         res.T, res.sig, res.bad, res.bounds = (res.T[:m], res.sig[:m], res.bad[:m],
                                                res.bounds[:m])
         w = (np.outer(ha * hb, pw)).ravel()
+        # the plane area the inconsistent value rays stand for (their rule weights)
+        counts["bad_area"] += float(w[res.bad].sum())
+        _check_consistent(counts)
         Q = _cell_sums(a, b, np.ascontiguousarray(res.T), w, n * n, False)
         # Error integrands: 3 chip/Newton terms, then the inconsistent-ray term
         B = np.empty((k, 4, 10))
@@ -1305,6 +1328,12 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
     Q0 = Q_l.rows.sum(axis=0)
+    box_volume = float(np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo)
+    if not Q0[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * box_volume:
+        raise EmptySolidError(
+            f"its first {counts['rays']} rays find no volume inside it (volume "
+            f"{Q0[0]:.3g}, of a {box_volume:.3g} box): coincident faces, a sheet, or a "
+            f"solid too thin for them, whose mass properties are not defined")
     scale = _moment_scales(Q0, frame, volume_only)
     # What the budget terms known up front leave the quadrature (propagated like the
     # reported estimates), but never less than the floor share
@@ -1884,13 +1913,14 @@ class MassProperties:
                 "warnings": list(self.warnings)}
 
 
-_TERMS = ("quadrature", "fixed_point", "result_size", "newton", "fit", "inconsistent")
+_TERMS = ("quadrature", "fixed_point", "result_size", "newton", "fit", "gaps",
+          "inconsistent")
 
 
 def _counted_terms(refine: bool):
     if refine:
-        return ("quadrature", "newton", "fit", "inconsistent")
-    return ("quadrature", "fixed_point", "result_size", "fit", "inconsistent")
+        return ("quadrature", "newton", "fit", "gaps", "inconsistent")
+    return ("quadrature", "fixed_point", "result_size", "fit", "gaps", "inconsistent")
 
 
 def _principal(I):
@@ -1951,8 +1981,8 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 
 
 def _prepare(source, solid, tolerance):
-    """(list of (name, spans source, PatchSet, fit-error-of-face), unit, file, warnings, import
-    s, the model's relative fit tolerance or None).
+    """(list of (name, spans source, PatchSet, face -> (fit error, edge gap)), unit, file,
+    warnings, import s, per part its fit tolerance relative to its own diagonal or None).
 
     A path is imported with the fit tolerance that ``tolerance`` asks for
     (:func:`solidray.tolerances.fit_tolerance_rel`)."""
@@ -1974,11 +2004,13 @@ def _prepare(source, solid, tolerance):
         out = []
         for i in idx:
             sm = model.solid_model(i)
-            fe = [f.fit_error for f in sm.faces]
+            fe = [(f.fit_error, getattr(f, "edge_gap", 0.0)) for f in sm.faces]
             out.append((names[i], sm, sm.patches,
-                        (lambda f, fe=fe: fe[f] if f >= 0 else 0.0)))
-        fit_rel = (float(model.tolerance) / float(model.length_scale)
-                   if hasattr(model, "tolerance") and hasattr(model, "length_scale") else None)
+                        (lambda f, fe=fe: fe[f] if f >= 0 else (0.0, 0.0))))
+        # each solid's fit tolerance relative to its own diagonal, as it was fitted
+        fit_rel = [float(sm.tolerance) / float(sm.length_scale)
+                   if hasattr(sm, "tolerance") and hasattr(sm, "length_scale") else None
+                   for _, sm, _, _ in out]
         return out, getattr(model, "unit", "mm"), file, warnings, import_s, fit_rel
     if isinstance(source, PatchSet):
         ps = source
@@ -1994,8 +2026,8 @@ def _prepare(source, solid, tolerance):
         sub = ps.subset(ps.solid == i)
         sub = PatchSet(sub.control_points, np.zeros(len(sub), np.int64), sub.face, sub.sign,
                        sub.param_map)
-        out.append((names[i], sub, sub, lambda f: 0.0))
-    return out, "", file, warnings, import_s, None
+        out.append((names[i], sub, sub, lambda f: (0.0, 0.0)))
+    return out, "", file, warnings, import_s, [None] * len(out)
 
 
 def _select(names, wanted, paths):
@@ -2088,17 +2120,37 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                                                  threads, volume_only=volume_only,
                                                  max_rays=max_rays, progress=prog)
         except InconsistentSolidError as e:
-            raise InconsistentSolidError(f"solid {name!r}: {e}", e.inconsistent, e.rays,
-                                         e.reasons) from None
+            hint = ""
+            if fit_rel[k] and fit_rel[k] > 2.0 * tolerances.FIT_TOLERANCE_MAX_REL:
+                # A coarse fit opens gaps between faces that rays slip through (a cap's
+                # trim band reaching past its fitted side): name it, it may be the cause
+                hint = (f"; or its faces were fitted too coarsely ({fit_rel[k]:.2g} of its "
+                        f"size; import with relative_tolerance <= "
+                        f"{tolerances.FIT_TOLERANCE_MAX_REL:.2g})")
+            raise InconsistentSolidError(f"solid {name!r}: {e}{hint}", e.inconsistent,
+                                         e.rays, e.reasons) from None
+        except EmptySolidError as e:
+            raise EmptySolidError(f"solid {name!r}: {e}") from None
         errors = dict(q.errors)
-        errors["fit"] = fit
+        errors.update(fit)
+        if q.inconsistent > max(tolerances.MASSPROPS_INCONSISTENT_MIN,
+                                tolerances.MASSPROPS_INCONSISTENT_SHARE * q.rays):
+            coarse = ""
+            if fit_rel[k] and fit_rel[k] > 2.0 * tolerances.FIT_TOLERANCE_MAX_REL:
+                coarse = (f"; they were fitted coarsely ({fit_rel[k]:.2g} of its size: import "
+                          f"with relative_tolerance <= {tolerances.FIT_TOLERANCE_MAX_REL:.2g})")
+            warnings.append(f"{name}: {q.inconsistent} of {q.rays} rays stayed inconsistent "
+                            f"(charged in the error estimate's 'inconsistent' term): its "
+                            f"faces leave gaps at their edges, or its shell is not closed"
+                            + coarse)
         res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays,
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
                             converged=q.converged, cells=q.cells, max_level=q.max_level)
         ee = res.error_estimate
         imax = max(float(np.max(np.abs(res.principal_moments))), np.finfo(float).tiny)
-        refs = {"volume": abs(res.volume), "center_of_mass": frame.diag, "inertia": imax}
+        refs = {"volume": max(abs(res.volume), np.finfo(float).tiny),
+                "center_of_mass": frame.diag, "inertia": imax}
         over = [k for k, ref in refs.items()
                 if not (volume_only and k != "volume") and ee[k] > tolerance * ref]
         if not q.converged:
@@ -2113,11 +2165,15 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         if q.converged and over:
             msg = f"{name}: the error estimate of {', '.join(over)} exceeds the tolerance"
             share = max(ee["terms"]["fit"][k] / (tolerance * refs[k]) for k in over)
-            if share >= 0.5 and fit_rel:
+            gaps = max(ee["terms"]["gaps"][x] / (tolerance * refs[x]) for x in over)
+            if gaps >= 0.5:
+                msg += (f" (the CAD model's own gaps between faces at their edges alone are "
+                        f"{gaps:.2g} of it: the solid is not defined more closely)")
+            elif share >= 0.5 and fit_rel[k]:
                 # the fit term scales with the fit tolerance: aim it at 0.1 of the budget
                 msg += (f" (the fit term alone is {share:.2g} of it: import with "
-                        f"relative_tolerance={fit_rel * 0.1 / share:.2g}; this model's is "
-                        f"{fit_rel:.2g})")
+                        f"relative_tolerance={fit_rel[k] * 0.1 / share:.2g}; this solid's "
+                        f"is {fit_rel[k]:.2g})")
             warnings.append(msg)
         results.append(res)
         all_m.append((q.moments, errors, frame))
@@ -2146,17 +2202,20 @@ def _check_scale(ps: PatchSet) -> None:
 
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                       volume_only=False, max_rays=None, progress=None):
-    """One solid's ray frame, caster, fit term (10,) and :class:`QuadratureResult`, as
-    :func:`mass_properties` computes them (``src, ps, fit_of`` a part of :func:`_prepare`,
-    ``cfg, rcfg`` the chip's and the repair casts' configurations)."""
+    """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
+    each) and :class:`QuadratureResult`, as :func:`mass_properties` computes them
+    (``src, ps, fit_of`` a part of :func:`_prepare`, ``cfg, rcfg`` the chip's and the
+    repair casts' configurations)."""
     _check_scale(ps)
     frame = ray_frame(ps.control_points)
     one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
     cast = _make_caster(one, cfg, refine, threads, rcfg)
-    fit = _face_fit_bounds(ps, fit_of, frame)
+    # The fit's error and the CAD model's own gaps at its edges: area x distance per face
+    fixed = {"fit": _face_fit_bounds(ps, lambda f: fit_of(f)[0], frame),
+             "gaps": _face_fit_bounds(ps, lambda f: fit_of(f)[1], frame)}
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
-                       progress=progress, fixed_errors=fit)
-    return frame, cast, fit, q
+                       progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"])
+    return frame, cast, fixed, q
 
 
 def _quadrature(source, tolerance, *, max_rays=None, threads=None):

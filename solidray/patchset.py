@@ -95,6 +95,15 @@ class PatchSet:
         return tolerances.length_scale(self.control_points)
 
     @cached_property
+    def magnitude(self) -> np.ndarray:
+        """(P,) float: each patch's largest |control-point coordinate|, computed once (the
+        size of the round-off in evaluating it, :data:`solidray.tolerances.NEWTON_ROUNDOFF`)."""
+        n = len(self)
+        if n == 0:
+            return np.zeros(0)
+        return np.abs(self.control_points.reshape(n, 48)).max(axis=1)
+
+    @cached_property
     def coordinate_range(self):
         """``(largest |coordinate|, smallest non-zero patch extent)`` of the control points
         (the extent: the largest side of a patch's control-point box; ``inf`` when every

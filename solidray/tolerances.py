@@ -198,6 +198,17 @@ NEWTON_STEP_STOP = 1e-9
 #: non-converged, e.g. at tangencies where the chip's average is kept instead).
 NEWTON_RESIDUAL_REL = 1e-10
 
+#: ...plus the residual's own round-off, which no Newton step can go below: evaluating
+#: S(u, v) (Bernstein weights, 4 x 4 products and sums: gamma_16 of the patch's largest
+#: |coordinate| M, the weights being non-negative and summing to 1) and subtracting
+#: o + t d (gamma_3 more, of M + |o| + |t|) leaves each component within
+#: gamma_19 (M + |o|_inf + |t|), the norm within sqrt(3) times that: this constant, a
+#: rounded-up sqrt(3) gamma_19, times (M + |o|_inf + |t|).  It matters only far from the
+#: origin: a 17 mm part 3e5 mm out has 0.38 mm patches whose 1e-10 is 3.8e-11 mm, below
+#: the ~1e-10 mm that round-off leaves there, so every root was rejected as unconverged
+#: and the part refused as inconsistent (found by a helper's STEP hunt, session 12).
+NEWTON_ROUNDOFF = 40 * 2.0 ** -53
+
 #: An inconsistent ray is re-cast at most this many times, each time from an origin moved
 #: across the ray by NUDGE_REL * k of the model's length scale (k = 1, 2, ...).
 REPAIR_ATTEMPTS = 2
@@ -321,7 +332,8 @@ MASSPROPS_MAX_RAYS = 1_000_000
 
 #: A solid whose rays stay inconsistent (after the deeper re-cast and the nudged ones:
 #: grouping.spans' repair) more often than MASSPROPS_INCONSISTENT_MIN rays and this share
-#: of the rays cast so far does not bound a volume: mass_properties raises
+#: of the rays cast gets a warning; where they also cover MASSPROPS_INCONSISTENT_AREA of
+#: the plane it does not bound a volume: mass_properties raises
 #: massprops.InconsistentSolidError instead of refining towards the inconsistent rays
 #: (each is charged its whole chord, so the quadrature chases them to the ray budget).
 #: Valid solids leave 0-3 of up to 1M rays inconsistent (session 11: the 16 models at
@@ -335,6 +347,20 @@ MASSPROPS_MAX_RAYS = 1_000_000
 #: with a face turned inside out 948k of 1.04M.
 MASSPROPS_INCONSISTENT_MIN = 100
 MASSPROPS_INCONSISTENT_SHARE = 1e-3
+
+#: ...but refused only where those rays also stand for more than this share of the
+#: projection plane (their quadrature weights, summed over every cell evaluated): a
+#: missing or inverted face, or a self-crossing surface, spoils an area, while rays that
+#: slip through gaps at edges (a CAD model sewn at 1e-2 mm, a coarse fit) lie in bands
+#: that shrink with the cells around them, are charged their chord and warned about
+#: (above MASSPROPS_INCONSISTENT_SHARE), not refused.  Measured in session 12 at 1e-4
+#: (budget 300k rays): the open cube 0.90 of the plane, the inverted one 2.45, the
+#: self-crossing sweep (models/bad) 0.95, each from the first 657 rays; valid solids whose
+#: faces leave gaps: a box with its top lifted 3e-3 mm and sewn 9e-5, a cylinder with a
+#: 2.5e-3 mm gap round both rims 4.4e-3, a chamfered 48-gon prism whose edges miss by
+#: 5e-3 mm 2.5e-3, the cylinder fitted to 1e-4 of its size 2.1e-3 (all four refused by
+#: the count alone before).
+MASSPROPS_INCONSISTENT_AREA = 0.05
 
 #: Floor of the volume scale as a fraction of the box volume (a solid the coarse rays
 #: miss entirely must not get a zero scale).

@@ -8,6 +8,7 @@ OCCT (evaluation, solid classifier, ray/shape intersector) is the reference.
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 import os
 import pickle
@@ -94,7 +95,15 @@ def test_model_loads_with_units_solids_and_all_faces(models, name):
     assert m.file_unit == UNIT_WORDS[ref["file_unit"]]
     assert len(m.solids) == ref["n_solids"]
     assert m.warnings == []
-    assert m.tolerance == pytest.approx(tolerances.FIT_TOLERANCE_REL * m.length_scale)
+    assert m.relative_tolerance == tolerances.FIT_TOLERANCE_REL
+    for s in m.solids:
+        assert s.tolerance == pytest.approx(tolerances.FIT_TOLERANCE_REL * s.length_scale)
+        assert s.length_scale <= m.length_scale * (1 + 1e-12)
+    assert m.tolerance == max(s.tolerance for s in m.solids)
+    # well-made parts: faces meet their edges to round-off, or to the 1e-7 mm of OCCT's
+    # approximated intersection curves (bspline_block's hole: 6.6e-8 mm, 1.2e-9 of it),
+    # so the 'gaps' term stays far below the 1e-6 default tolerance
+    assert max(f.edge_gap for f in m.faces) <= 1e-8 * m.length_scale
     assert "mm" in m.describe() and m.file_unit in m.describe()
     nface = 0
     for s in m.solids:
@@ -482,6 +491,34 @@ def test_tolerance_argument_drives_the_fit():
     assert len(coarse.patches) < len(fine.patches)
     for m in (coarse, fine):
         assert dense_face_error(m, m.faces[0]) <= m.tolerance
+
+
+def test_each_solid_is_fitted_relative_to_its_own_size(tmp_path):
+    # Two 10 mm cylinders 5000 mm apart in one assembly: each is fitted to the relative
+    # tolerance of its own diagonal, not of the assembly's (which made the far one's fit
+    # 300x coarser, relative to itself, than the same part alone)
+    import cadquery as cq
+    cyl = cq.Solid.makeCylinder(5, 10)
+    assy = (cq.Assembly(name="pair").add(cyl, name="near")
+            .add(cyl, name="far", loc=cq.Location(cq.Vector(5000, 0, 0))))
+    path = tmp_path / "far_pair.step"
+    assy.export(str(path))
+    m = load_step(path, relative_tolerance=1e-7)
+    assert [s.path for s in m.solids] == ["pair/near", "pair/near#2"]   # one product, twice
+    assert m.length_scale > 5000
+    for s in m.solids:
+        assert s.length_scale == pytest.approx(math.sqrt(10 ** 2 + 10 ** 2 + 10 ** 2), rel=1e-3)
+        assert s.tolerance == pytest.approx(1e-7 * s.length_scale)
+        one = m.solid_model(s.index)
+        assert one.tolerance == s.tolerance and one.length_scale == s.length_scale
+        assert max(f.fit_error for f in one.faces) <= s.tolerance
+    near, far = (m.solid_model(i) for i in range(2))
+    assert len(near.patches) == len(far.patches)
+    assert "of each solid's diagonal" in m.describe()
+    # an absolute tolerance is every solid's
+    coarse = load_step(path, tolerance=1e-3)
+    assert coarse.relative_tolerance is None
+    assert [s.tolerance for s in coarse.solids] == [1e-3, 1e-3]
 
 
 def test_solid_model_and_pickle(models):

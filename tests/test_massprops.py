@@ -21,8 +21,8 @@ import pytest
 
 from solidray import cli, tolerances
 from solidray.cad_import import load_step
-from solidray.massprops import (DIRECTION, InconsistentSolidError, integrate_rays,
-                                mass_properties, ray_frame)
+from solidray.massprops import (DIRECTION, EmptySolidError, InconsistentSolidError,
+                                integrate_rays, mass_properties, ray_frame)
 
 from solids import bulged_cube, bulged_cube_volume, flip, torus
 
@@ -389,6 +389,115 @@ def test_scaled_solid_is_the_same_solid(scale):
         got.total.error_estimate["volume"] / scale ** 3)
 
 
+def test_a_shell_without_volume_is_refused():
+    # Two coincident squares facing away from each other close a shell with no inside
+    # (a helper's STEP hunt: such a file ran to the ray budget, 116 s, then divided by
+    # its zero volume)
+    g = np.linspace(0.0, 1.0, 4)
+    sq = np.stack(list(np.meshgrid(g, g, indexing="ij")) + [np.zeros((4, 4))], axis=-1)
+    with pytest.raises(EmptySolidError, match="find no volume inside it"):
+        mass_properties(np.stack([sq, flip(sq[None])[0]]), 1e-4)
+
+
+def test_coarse_fit_is_charged_not_refused():
+    # A fit 1000x coarser than solidray's own (1e-4 of the part) opens gaps at the
+    # cylinder's rims that rays slip through: thin bands of inconsistent rays, charged
+    # their chord and warned about.  (Counted alone they made this valid solid refused.)
+    m = load_step(MODELS / "cylinder.step", relative_tolerance=1e-4)
+    p = mass_properties(m, 1e-3, max_rays=100_000)
+    s = p.solids[0]
+    assert s.inconsistent_rays > tolerances.MASSPROPS_INCONSISTENT_MIN
+    assert any("stayed inconsistent" in w and "fitted coarsely (0.0001 of its size" in w
+               for w in p.warnings)
+    assert abs(s.volume - math.pi * 100 * 30) <= s.error_estimate["volume"]
+    assert s.error_estimate["terms"]["inconsistent"]["volume"] > 0
+
+
+def _sewn_box_with_a_gap(path, lift):
+    """A 10 mm box whose top face is lifted by ``lift`` and sewn back at 1e-2 mm (OCCT's
+    BRepCheck calls it valid: its edge tolerances cover the gap), written to ``path``;
+    returns OCCT's volume of it."""
+    import cadquery as cq
+    from OCP.BRepBuilderAPI import (BRepBuilderAPI_MakeSolid, BRepBuilderAPI_Sewing,
+                                    BRepBuilderAPI_Transform)
+    from OCP.BRepLib import BRepLib
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.TopAbs import TopAbs_SHELL
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from OCP.gp import gp_Trsf, gp_Vec
+    sew = BRepBuilderAPI_Sewing(1e-2)
+    for f in cq.Shape.cast(BRepPrimAPI_MakeBox(10, 10, 10).Shape()).Faces():
+        if abs(f.Center().z - 10) < 1e-9:
+            t = gp_Trsf()
+            t.SetTranslation(gp_Vec(0, 0, lift))
+            f = cq.Shape.cast(BRepBuilderAPI_Transform(f.wrapped, t, True).Shape())
+        sew.Add(f.wrapped)
+    sew.Perform()
+    shell = TopExp_Explorer(sew.SewedShape(), TopAbs_SHELL).Current()
+    solid = BRepBuilderAPI_MakeSolid(TopoDS.Shell_s(shell)).Solid()
+    BRepLib.OrientClosedSolid_s(solid)
+    cq.exporters.export(cq.Workplane().add(cq.Shape.cast(solid)), str(path))
+    return cq.importers.importStep(str(path)).val().Volume()
+
+
+def test_gaps_between_sewn_faces_are_charged(tmp_path):
+    # Found by a helper's STEP hunt: the volume of a model whose faces miss their edges by
+    # 3e-3 mm is only defined to ~area x gap; the estimate ignored it and missed OCCT by
+    # 9x (top lifted; 37x lowered), with no warning.  Now each face is charged its area x
+    # its edges' measured distance from it (the 'gaps' term), and the import warns.
+    for lift in (3e-3, -3e-3):
+        path = tmp_path / f"gap_box_{lift:+g}.step"
+        ref = _sewn_box_with_a_gap(path, lift)
+        m = load_step(path)
+        assert max(f.edge_gap for f in m.faces) == pytest.approx(abs(lift) / 2, rel=0.05)
+        assert any("off their shared edges" in w for w in m.warnings)
+        p = mass_properties(path, 1e-4, max_rays=150_000)
+        s = p.solids[0]
+        gaps = s.error_estimate["terms"]["gaps"]["volume"]
+        assert gaps >= 0.5 * 100 * abs(lift)      # at least the top face's area x its gap
+        assert abs(s.volume - ref) <= s.error_estimate["volume"]
+        assert any("gaps between faces" in w for w in p.warnings)
+
+
+def test_small_parts_far_apart_in_an_assembly(tmp_path):
+    # Two 10 mm cylinders 5000 mm apart.  When the fit tolerance was relative to the
+    # assembly (5010 mm), each cylinder's side was fitted to 5e-4 mm at 1e-4 (3e-5 of its
+    # own size): its caps' trim band then reached past the fitted side, rays there crossed
+    # a cap and nothing else, and the valid solid was refused as inconsistent
+    import cadquery as cq
+    cyl = cq.Solid.makeCylinder(5, 10)
+    assy = (cq.Assembly(name="pair").add(cyl, name="near")
+            .add(cyl, name="far", loc=cq.Location(cq.Vector(5000, 0, 0))))
+    path = tmp_path / "far_pair.step"
+    assy.export(str(path))
+    mp = mass_properties(str(path), 1e-4)
+    exact = math.pi * 25 * 10
+    for s, x in zip(mp.solids, (0.0, 5000.0)):
+        assert s.inconsistent_rays == 0
+        assert abs(s.volume - exact) <= s.error_estimate["volume"] <= 1e-4 * exact
+        assert abs(s.center_of_mass[0] - x) <= s.error_estimate["center_of_mass"]
+    # the same part twice: the same rays in its own frame, the same volume
+    assert mp.solids[0].rays == mp.solids[1].rays
+    assert mp.solids[0].volume == pytest.approx(mp.solids[1].volume, rel=1e-12)
+
+
+@pytest.mark.parametrize("scale, offset", [(0.1, 1e6), (1.0, 1e7)])
+def test_solid_far_from_the_origin_is_the_same_solid(scale, offset):
+    # Far out, round-off alone leaves Newton a residual of a few ulps of the coordinates
+    # (~1e-9 at 1e7), above 1e-10 of a 0.1-wide patch: before the residual test allowed
+    # for it (tolerances.NEWTON_ROUNDOFF) every root there counted as unconverged, and
+    # both cubes were refused as inconsistent (~150 of 14k rays)
+    ref = mass_properties(bulged_cube() * scale, 1e-3, max_rays=60_000)
+    got = mass_properties(bulged_cube() * scale + offset, 1e-3, max_rays=60_000)
+    assert got.total.inconsistent_rays == 0
+    assert got.total.rays == pytest.approx(ref.total.rays, rel=0.01)
+    assert abs(got.total.volume - bulged_cube_volume(0.25) * scale ** 3) <= (
+        got.total.error_estimate["volume"])
+    assert np.all(np.abs(got.total.center_of_mass - ref.total.center_of_mass - offset)
+                  <= got.total.error_estimate["center_of_mass"] + 1e-15 * offset)
+
+
 def test_revolution_against_greens_theorem(tmp_path):
     # A 270-degree revolution of a B-spline profile, against its exact moments (Green's
     # theorem along the spline, tests/reference.py).  OCCT's own inertia is off by ~1e-6
@@ -605,6 +714,21 @@ def test_cli_json_round_trip(commands, capsys):
     V, c, I = occt_ref("assembly_two")
     assert abs(doc["total"]["reference"]["volume"] - V) <= 1e-9 * V
     assert json.loads(json.dumps(doc)) == doc
+
+
+def test_cli_json_survives_occt_messages(commands, capfd, tmp_path):
+    # OCCT's reader prints a file's defects on the process's stdout (found by a helper's
+    # STEP hunt: "*** ERR StepReaderData : Unresolved Reference ***" before the JSON);
+    # they now go to the warnings
+    text = (MODELS / "cylinder.step").read_text()
+    end = text.index("ENDSEC;", text.index("DATA;"))
+    path = tmp_path / "dangling.step"
+    path.write_text(text[:end] + "#99998 = VERTEX_POINT('',#99997);\n" + text[end:])
+    rc = commands(["massprops", str(path), "--tolerance", "1e-2", "--json"])
+    out = capfd.readouterr().out
+    assert rc == 0
+    doc = json.loads(out)
+    assert any("Unresolved Reference" in w for w in doc["warnings"])
 
 
 def test_cli_table_and_solid(commands, capsys):
