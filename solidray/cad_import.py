@@ -141,10 +141,13 @@ class Solid:
     ----------
     index : int
     name : str
-        From the STEP product (or the XCAF label of the solid itself, where it has one).
+        From the STEP instance (its NEXT_ASSEMBLY_USAGE_OCCURRENCE name, unless that is
+        empty or a bare number) or else product (or the XCAF label of the solid itself,
+        where it has one).
     path : str
-        Assembly path of product names, e.g. ``"TOP/BOTTOM/box1"``; a part holding several
-        solids appends ``[k]``; repeated instances of one product append ``#n``.
+        Assembly path of those names, e.g. ``"TOP/BOTTOM/box1"``; a part holding several
+        solids appends ``[k]``; repeated paths (instances without names of their own)
+        append ``#n``.
     note : str
         ``''`` or what was done to make it a solid (e.g. ``'closed shell treated as a
         solid'``, ``'inside-out solid: orientation reversed'``).
@@ -869,7 +872,14 @@ def hermite_fit(ad, bounds, tol, snap):
             # error not attributable to a direction (should not happen): refine both
             new_u, new_v = counts[0] * 2, counts[1] * 2
         if new_u.sum() * new_v.sum() > MAX_PATCHES_PER_FACE:
-            break
+            # Take the largest part of this refinement that the limit allows (until no
+            # cell can grow any more), not none of it
+            f = math.sqrt(MAX_PATCHES_PER_FACE / float(new_u.sum() * new_v.sum()))
+            new_u = np.maximum(counts[0], np.floor(new_u * f).astype(counts[0].dtype))
+            new_v = np.maximum(counts[1], np.floor(new_v * f).astype(counts[1].dtype))
+            if (new_u.sum() * new_v.sum() > MAX_PATCHES_PER_FACE
+                    or (np.array_equal(new_u, counts[0]) and np.array_equal(new_v, counts[1]))):
+                break
         counts = [new_u, new_v]
     cp, ug, vg, err = best
     return cp, ug, vg, err, False
@@ -1288,9 +1298,15 @@ class _SolidItem:
     note: str = ""
 
 
-def _leaves(st, label, loc, prefix, out):
-    """Walk an XCAF assembly: (path names, label, accumulated location) per simple shape."""
+def _leaves(st, label, loc, prefix, out, instance=""):
+    """Walk an XCAF assembly: (path names, label, accumulated location) per simple shape.
+
+    Each level is named by its instance (the STEP NEXT_ASSEMBLY_USAGE_OCCURRENCE's name,
+    e.g. 'far' for the second use of a product 'near', 'Bolt<2>') where that is a name
+    and not a bare number, else by its product."""
     name = _label_name(label) or "unnamed"
+    if instance and not instance.isdigit():
+        name = instance
     if st.IsAssembly_s(label):
         comps = TDF_LabelSequence()
         st.GetComponents_s(label, comps, False)
@@ -1299,7 +1315,8 @@ def _leaves(st, label, loc, prefix, out):
             ref = TDF_Label()
             if not st.GetReferredShape_s(comp, ref):
                 continue
-            _leaves(st, ref, loc.Multiplied(st.GetLocation_s(comp)), prefix + [name], out)
+            _leaves(st, ref, loc.Multiplied(st.GetLocation_s(comp)), prefix + [name], out,
+                    _label_name(comp))
     elif st.IsSimpleShape_s(label):
         out.append((prefix + [name], label, loc))
 
@@ -1546,8 +1563,10 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
             if not fd["converged"]:
                 warnings.append(f"{it.path}: face {f_index} ({fd['surface_type']}) reached "
                                 f"fit error {fd['fit_error']:.3g} mm > target "
-                                f"{tolerances.FIT_TARGET_FRACTION * tol:.3g} mm "
-                                f"(patch limit {MAX_PATCHES_PER_FACE})")
+                                f"{tolerances.FIT_TARGET_FRACTION * tol:.3g} mm with "
+                                f"{n} patches (a finer grid would pass the limit of "
+                                f"{MAX_PATCHES_PER_FACE} per face, or of "
+                                f"{MAX_FIT_ROUNDS} refinements)")
             if fd["loop_gap"] > tol:
                 warnings.append(f"{it.path}: face {f_index} trim loop has a gap of "
                                 f"{fd['loop_gap']:.3g} mm between edges")

@@ -1336,9 +1336,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             f"solid too thin for them, whose mass properties are not defined")
     scale = _moment_scales(Q0, frame, volume_only)
     # What the budget terms known up front leave the quadrature (propagated like the
-    # reported estimates), but never less than the floor share
+    # reported estimates), but never less than the floor share, of the tolerance or, where
+    # those terms alone exceed it (a CAD model with gaps at its edges: the solid is not
+    # defined more closely), of them
     r_fix = _budget_ratio(Q0, fixed, frame, scale, tolerance, volume_only)
-    q_share = max(tolerances.MASSPROPS_QUADRATURE_FLOOR,
+    q_share = max(tolerances.MASSPROPS_QUADRATURE_FLOOR * max(1.0, r_fix),
                   (1.0 - tolerances.MASSPROPS_BUDGET_MARGIN) - r_fix)
 
     # Leaves: cell id, children ids (4,), error (10,), value (10,)

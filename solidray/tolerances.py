@@ -238,7 +238,11 @@ MASSPROPS_BUDGET_MARGIN = 0.1
 
 #: ...but never less than this share of the tolerance: a part whose fit term alone nearly
 #: uses the tolerance (torus: 0.96 of 1e-6) would otherwise refine without end.  Its
-#: total estimate then exceeds the tolerance, and mass_properties warns.
+#: total estimate then exceeds the tolerance, and mass_properties warns.  Where the terms
+#: known up front exceed the tolerance (r times it: a sewn CAD model's gaps), the floor is
+#: this share of them, r times the tolerance: refining below what the model itself defines
+#: only chased the rays that slip through its gaps to the ray budget (a cylinder with a
+#: 2.5e-3 mm gap at its rims, r = 6.4 at 1e-4: 1.04M rays, 182k of them inconsistent).
 MASSPROPS_QUADRATURE_FLOOR = 0.25
 
 #: A leaf's value is the sum of its four children's rules, and |Q_cell - sum Q_children|

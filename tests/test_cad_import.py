@@ -493,6 +493,21 @@ def test_tolerance_argument_drives_the_fit():
         assert dense_face_error(m, m.faces[0]) <= m.tolerance
 
 
+def test_fit_takes_what_the_patch_limit_allows(monkeypatch):
+    # A fit whose next refinement would pass the limit takes the largest part of it that
+    # fits, instead of stopping (a helper's hunt: a NURBS face with weights 1/30..30 gave
+    # up at 64 x 64 of 65536 patches, 1.4e-3 mm off; it now converges at 1e-6)
+    import solidray.cad_import as ci
+    monkeypatch.setattr(ci, "MAX_PATCHES_PER_FACE", 200)
+    m = ci.load_step(MODELS / "torus.step", relative_tolerance=1e-10)
+    (face,) = m.faces
+    n = face.grid[0] * face.grid[1]
+    assert 150 <= n <= 200
+    # (before: it stopped at 18 x 9 = 162 patches, 1.8e-2 mm off; now 14 x 14, 3.1e-3)
+    assert face.fit_error < 5e-3
+    assert any(f"with {n} patches" in w and "limit of 200" in w for w in m.warnings)
+
+
 def test_each_solid_is_fitted_relative_to_its_own_size(tmp_path):
     # Two 10 mm cylinders 5000 mm apart in one assembly: each is fitted to the relative
     # tolerance of its own diagonal, not of the assembly's (which made the far one's fit
@@ -504,7 +519,8 @@ def test_each_solid_is_fitted_relative_to_its_own_size(tmp_path):
     path = tmp_path / "far_pair.step"
     assy.export(str(path))
     m = load_step(path, relative_tolerance=1e-7)
-    assert [s.path for s in m.solids] == ["pair/near", "pair/near#2"]   # one product, twice
+    # one product used twice: each solid is named by its instance (NAUO) name
+    assert [(s.name, s.path) for s in m.solids] == [("near", "pair/near"), ("far", "pair/far")]
     assert m.length_scale > 5000
     for s in m.solids:
         assert s.length_scale == pytest.approx(math.sqrt(10 ** 2 + 10 ** 2 + 10 ** 2), rel=1e-3)
