@@ -119,3 +119,14 @@ def divergence_volume(P, n=8):
     Sv = np.einsum("ai,bj,pijc->pabc", B, dB, P)
     f = np.einsum("pabc,pabc->pab", S, np.cross(Su, Sv))
     return float(np.einsum("a,b,pab->", w, w, f) / 3.0)
+
+
+def write_far_pair(path, distance=5000.0):
+    """A STEP assembly 'pair' of one product, a 10 mm cylinder (r 5, h 10), placed twice:
+    as 'near' at the origin and as 'far' ``distance`` along x; written with cadquery."""
+    import cadquery as cq
+    cyl = cq.Solid.makeCylinder(5, 10)
+    assy = (cq.Assembly(name="pair").add(cyl, name="near")
+            .add(cyl, name="far", loc=cq.Location(cq.Vector(distance, 0, 0))))
+    assy.export(str(path))
+    return path

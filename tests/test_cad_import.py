@@ -512,12 +512,8 @@ def test_each_solid_is_fitted_relative_to_its_own_size(tmp_path):
     # Two 10 mm cylinders 5000 mm apart in one assembly: each is fitted to the relative
     # tolerance of its own diagonal, not of the assembly's (which made the far one's fit
     # 300x coarser, relative to itself, than the same part alone)
-    import cadquery as cq
-    cyl = cq.Solid.makeCylinder(5, 10)
-    assy = (cq.Assembly(name="pair").add(cyl, name="near")
-            .add(cyl, name="far", loc=cq.Location(cq.Vector(5000, 0, 0))))
-    path = tmp_path / "far_pair.step"
-    assy.export(str(path))
+    from solids import write_far_pair
+    path = write_far_pair(tmp_path / "far_pair.step")
     m = load_step(path, relative_tolerance=1e-7)
     # one product used twice: each solid is named by its instance (NAUO) name
     assert [(s.name, s.path) for s in m.solids] == [("near", "pair/near"), ("far", "pair/far")]

@@ -465,12 +465,8 @@ def test_small_parts_far_apart_in_an_assembly(tmp_path):
     # assembly (5010 mm), each cylinder's side was fitted to 5e-4 mm at 1e-4 (3e-5 of its
     # own size): its caps' trim band then reached past the fitted side, rays there crossed
     # a cap and nothing else, and the valid solid was refused as inconsistent
-    import cadquery as cq
-    cyl = cq.Solid.makeCylinder(5, 10)
-    assy = (cq.Assembly(name="pair").add(cyl, name="near")
-            .add(cyl, name="far", loc=cq.Location(cq.Vector(5000, 0, 0))))
-    path = tmp_path / "far_pair.step"
-    assy.export(str(path))
+    from solids import write_far_pair
+    path = write_far_pair(tmp_path / "far_pair.step")
     mp = mass_properties(str(path), 1e-4)
     exact = math.pi * 25 * 10
     for s, x in zip(mp.solids, (0.0, 5000.0)):
