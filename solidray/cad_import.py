@@ -51,6 +51,7 @@ from .tolerances import length_scale
 
 from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Curve2d, BRepAdaptor_Surface
+from OCP.Extrema import Extrema_ExtPC
 from OCP.BRepBndLib import BRepBndLib
 from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeSolid
 from OCP.BRepClass3d import BRepClass3d_SolidClassifier
@@ -990,7 +991,7 @@ def face_loops(face, ad, chord_tol):
             if e.Orientation() == TopAbs_REVERSED:
                 t0, t1 = t1, t0
             seg = sample_pcurve(c2d, surf, t0, t1, chord_tol, c2d.GetType() == GeomAbs_Line)
-            off = max(off, edge_gap(e, c2d, surf))
+            off = max(off, edge_gap(e, c2d, surf, chord_tol))
             if pts:
                 gap = max(gap, float(np.linalg.norm(np.diff(surf(np.array([pts[-1], seg[0]])),
                                                             axis=0))))
@@ -1011,11 +1012,16 @@ def face_loops(face, ad, chord_tol):
 EDGE_GAP_SAMPLES = 23
 
 
-def edge_gap(edge, c2d, surf) -> float:
-    """Largest distance (mm) between an edge's 3D curve C(t) and its face's surface at the
-    edge's pcurve, S(p(t)), over ``EDGE_GAP_SAMPLES`` equally spaced t (the edge being
-    SameParameter, as BRepCheck requires); an edge that is not gets its OCCT tolerance,
-    which bounds the distance, and a degenerate one (a pole) 0.
+def edge_gap(edge, c2d, surf, small) -> float:
+    """Largest distance (mm) from the face's boundary, S(p(t)) at ``EDGE_GAP_SAMPLES``
+    equally spaced t of the edge's pcurve p, to the edge's 3D curve C: |S(p(t)) - C(t)|
+    (the edge being SameParameter, as BRepCheck requires), or, where that exceeds
+    ``small`` (mm: the trims' chord tolerance, below which no distance matters), the
+    distance to the nearest point of C (a pcurve running the other way, as on a face whose
+    orientation OCCT's reader repaired with an edge tolerance as long as the edge, is as
+    close to C as it looks); an edge
+    that is not SameParameter gets its OCCT tolerance, which bounds the distance, and a
+    degenerate one (a pole) 0.
 
     A CAD system may leave its faces apart by up to its edge tolerance (a sewn model's
     1e-2 mm, say) and still call the solid closed: the solid is then only defined to
@@ -1029,7 +1035,21 @@ def edge_gap(edge, c2d, surf) -> float:
     t = np.linspace(c2d.FirstParameter(), c2d.LastParameter(), EDGE_GAP_SAMPLES)
     on_face = surf(_pcurve_points(c2d, t))
     on_edge = np.array([curve.Value(x).Coord() for x in t.tolist()], dtype=np.float64)
-    return float(np.linalg.norm(on_face - on_edge, axis=1).max())
+    dist = np.linalg.norm(on_face - on_edge, axis=1)
+    # Where that is not small, measure to the nearest point of the curve instead (its
+    # interior extrema, and its two ends)
+    far = np.flatnonzero(dist > small)
+    if far.size:
+        ends = on_edge[[0, -1]]
+        for i in far.tolist():
+            p = on_face[i]
+            best = float(np.linalg.norm(ends - p, axis=1).min())
+            ext = Extrema_ExtPC(gp_Pnt(*p.tolist()), curve)
+            if ext.IsDone():
+                for k in range(1, ext.NbExt() + 1):
+                    best = min(best, math.sqrt(ext.SquareDistance(k)))
+            dist[i] = min(dist[i], best)
+    return float(dist.max())
 
 
 def face_patches(face, tol, snap=None):
@@ -1540,6 +1560,7 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
                                 if n)
         start = sum(len(p) for p in sets)
         gaps = 0.0
+        loop_gaps = []
         for k, (fd, face, sign) in enumerate(conv["faces"]):
             cp, ug, vg = fd["cp"], fd["ug"], fd["vg"]
             nu, nv = cp.shape[:2]
@@ -1568,9 +1589,15 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
                                 f"{MAX_PATCHES_PER_FACE} per face, or of "
                                 f"{MAX_FIT_ROUNDS} refinements)")
             if fd["loop_gap"] > tol:
-                warnings.append(f"{it.path}: face {f_index} trim loop has a gap of "
-                                f"{fd['loop_gap']:.3g} mm between edges")
+                loop_gaps.append((f_index, fd["loop_gap"]))
             gaps = max(gaps, fd["edge_gap"])
+        if loop_gaps:
+            # (one line per solid: a chamfered polygon can have one at every face)
+            ids = ", ".join(str(f) for f, _ in loop_gaps[:8])
+            more = f" and {len(loop_gaps) - 8} more" if len(loop_gaps) > 8 else ""
+            word = "face" if len(loop_gaps) == 1 else "faces"
+            warnings.append(f"{it.path}: trim loops with gaps between edges, up to "
+                            f"{max(g for _, g in loop_gaps):.3g} mm, at {word} {ids}{more}")
         if gaps > tol:
             # (once per solid: a sewn model has such gaps at many faces)
             warnings.append(f"{it.path}: its faces lie up to {gaps:.3g} mm off their shared "

@@ -460,6 +460,18 @@ def test_gaps_between_sewn_faces_are_charged(tmp_path):
         assert any("gaps between faces" in w for w in p.warnings)
 
 
+def test_faceted_box_with_a_face_repaired_by_the_reader():
+    # tests/data/faceted_box_oneflip.step (a helper's hand-written FACETED_BREP, one
+    # face's loop the wrong way round; OCCT's reader repairs it, giving one edge a
+    # tolerance as long as the edge and a pcurve running against it).  Measured at equal
+    # parameters that edge looked 6 mm off its face, which widened every edge band to
+    # 6 mm and merged the box's crossings into nothing
+    m = load_step(Path(__file__).parent / "data" / "faceted_box_oneflip.step")
+    assert max(f.edge_gap for f in m.faces) < 1e-9
+    p = mass_properties(m, 1e-4)
+    assert abs(p.total.volume - 240.0) <= p.total.error_estimate["volume"]
+
+
 def test_small_parts_far_apart_in_an_assembly(tmp_path):
     # Two 10 mm cylinders 5000 mm apart.  When the fit tolerance was relative to the
     # assembly (5010 mm), each cylinder's side was fitted to 5e-4 mm at 1e-4 (3e-5 of its
