@@ -1281,6 +1281,37 @@ def check_step_file(path: str) -> None:
                              f"{size} bytes)")
 
 
+_ENTITY = re.compile(rb"#(\d+)\s*=([^;]*);")
+
+
+def nested_length_unit(path: str):
+    """``(unit, the unit it is defined through)`` where the file's length unit is a
+    CONVERSION_BASED_UNIT whose factor is a LENGTH_MEASURE_WITH_UNIT in *another*
+    conversion-based unit (a FOOT of 12 INCH, legal STEP), else None.
+
+    OCCT's reader (7.9) resolves one level only and reads such a file at the wrong scale
+    (1 FOOT as 1 mm, 304.8x too small; ``test_nested_length_unit_is_refused`` checks that
+    it still does), so load_step refuses it rather than return wrong numbers.
+    """
+    with open(path, "rb") as fh:
+        text = fh.read()
+    if text.count(b"CONVERSION_BASED_UNIT") < 2:
+        return None
+    ents = {int(m.group(1)): m.group(2) for m in _ENTITY.finditer(text)}
+    units = {}   # length conversion-based units: id -> (name, id of the factor's measure)
+    for k, body in ents.items():
+        if b"CONVERSION_BASED_UNIT" in body and b"LENGTH_UNIT" in body:
+            m = re.search(rb"CONVERSION_BASED_UNIT\s*\(\s*'([^']*)'\s*,\s*#(\d+)", body)
+            if m:
+                units[k] = (m.group(1).decode("latin-1"), int(m.group(2)))
+    for name, measure in units.values():
+        refs = re.findall(rb"#(\d+)", ents.get(measure, b""))
+        inner = units.get(int(refs[-1])) if refs else None
+        if inner is not None:
+            return name, inner[0]
+    return None
+
+
 _UNIT_NAMES = {"MILLIMETRE": "millimetre", "MILLIMETER": "millimetre", "MM": "millimetre",
                "METRE": "metre", "METER": "metre", "M": "metre", "INCH": "inch",
                "IN": "inch", "FOOT": "foot", "FT": "foot", "CENTIMETRE": "centimetre",
@@ -1512,6 +1543,12 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     t_start = time.perf_counter()
     path = os.fspath(path)
     check_step_file(path)
+    nested = nested_length_unit(path)
+    if nested is not None:
+        raise CadImportError(
+            f"{path}: its length unit {nested[0]!r} is defined through another "
+            f"conversion-based unit ({nested[1]!r}), which OCCT's reader does not apply "
+            f"(it reads such a file at the wrong scale); define {nested[0]!r} in SI units")
     warnings = []
     try:
         occt = []

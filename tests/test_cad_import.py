@@ -493,6 +493,32 @@ def test_tolerance_argument_drives_the_fit():
         assert dense_face_error(m, m.faces[0]) <= m.tolerance
 
 
+def test_nested_length_unit_is_refused(tmp_path):
+    # A FOOT defined as 12 INCH, the INCH as 25.4 mm: legal STEP, but OCCT's reader
+    # resolves one level and reads it at the wrong scale (a helper's hunt: 1 ft as 1 mm,
+    # reported as "file unit foot", 2.8e7x the volume off).  load_step refuses it.
+    import re
+    import cadquery as cq
+    text = (MODELS / "shelled_box.step").read_text()          # written in inches
+    inch = re.search(r"#308 = (\( CONVERSION_BASED_UNIT\('INCH',#310\)[^;]*);", text)
+    assert inch is not None
+    end = text.index("ENDSEC;", text.index("DATA;"))
+    foot = (text[:end] + f"#993 = {inch.group(1)};\n"
+            "#990 = LENGTH_MEASURE_WITH_UNIT(LENGTH_MEASURE(12.),#993);\n" + text[end:])
+    foot = foot.replace("#308 = ( CONVERSION_BASED_UNIT('INCH',#310)",
+                        "#308 = ( CONVERSION_BASED_UNIT('FOOT',#990)")
+    path = tmp_path / "foot_of_inches.step"
+    path.write_text(foot)
+    # (OCCT's own reading: not 12**3 times the inch file's volume; if a later OCCT gets
+    # this right, the refusal can go)
+    v_inch = cq.importers.importStep(str(MODELS / "shelled_box.step")).val().Volume()
+    v_foot = cq.importers.importStep(str(path)).val().Volume()
+    assert not math.isclose(v_foot, 12 ** 3 * v_inch, rel_tol=1e-6)
+    with pytest.raises(CadImportError, match="'FOOT' is defined through another "
+                                             "conversion-based unit \\('INCH'\\)"):
+        load_step(path)
+
+
 def test_fit_takes_what_the_patch_limit_allows(monkeypatch):
     # A fit whose next refinement would pass the limit takes the largest part of it that
     # fits, instead of stopping (a helper's hunt: a NURBS face with weights 1/30..30 gave
