@@ -2179,6 +2179,8 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
             warnings.append(msg)
         results.append(res)
         all_m.append((q.moments, errors, frame))
+    if len(parts) > 1:
+        warnings += _overlap_warnings(parts, results, tolerance, threads)
     total = _total(results, all_m, density, refine)
     seconds = time.perf_counter() - t_start
     total.seconds = seconds
@@ -2186,6 +2188,60 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         progress(1.0, "done")
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
                           DIRECTION.copy(), cfg, warnings, import_s, rcfg)
+
+
+#: Rays per side of the grid that looks for overlapping solids, and the most pairs checked.
+_OVERLAP_GRID = 24
+_OVERLAP_PAIRS = 100
+
+
+def _overlap_warnings(parts, results, tolerance, threads) -> list:
+    """Warnings for solids that overlap (the total counts their common volume twice).
+
+    For each pair of ``parts`` (:func:`_prepare`) whose control-point boxes overlap, a
+    ``_OVERLAP_GRID``-squared grid of rays through the common box is cast through both,
+    and the spans' common length integrated over it; a pair is reported where that
+    exceeds ``tolerance`` of the smaller solid's volume (``results``).  Solids that only
+    touch share no length.  A coarse grid can miss a thin interference: this flags
+    overlaps, it does not prove their absence.
+    """
+    from .grouping import spans
+    boxes = [(ps.boxes[1][0], ps.boxes[2][0]) for _, _, ps, _ in parts]
+    pairs = [(i, j) for i in range(len(parts)) for j in range(i + 1, len(parts))
+             if np.all(np.minimum(boxes[i][1], boxes[j][1])
+                       > np.maximum(boxes[i][0], boxes[j][0]))]
+    out = []
+    cfg = kernel_config(tolerance)
+    n = _OVERLAP_GRID
+    g = (np.arange(n) + 0.5) / n
+    for i, j in pairs[:_OVERLAP_PAIRS]:
+        lo = np.maximum(boxes[i][0], boxes[j][0])
+        hi = np.minimum(boxes[i][1], boxes[j][1])
+        corners = np.array([[(lo, hi)[k >> c & 1][c] for c in range(3)] for k in range(8)])
+        fr = ray_frame(corners)
+        a = np.repeat(fr.lo[0] + g * (fr.hi[0] - fr.lo[0]), n)
+        b = np.tile(fr.lo[1] + g * (fr.hi[1] - fr.lo[1]), n)
+        o = fr.origins(a, b)
+        d = np.broadcast_to(fr.axes[2], o.shape)
+        si, sj = (spans(parts[k][1], o, d, cfg, threads=threads, origins_outside=True)
+                  for k in (i, j))
+        common = 0.0
+        for r in np.intersect1d(si.ray, sj.ray):
+            for x0, x1 in zip(si.t_enter[si.ray == r], si.t_exit[si.ray == r]):
+                y0 = sj.t_enter[sj.ray == r]
+                y1 = sj.t_exit[sj.ray == r]
+                common += float(np.clip(np.minimum(x1, y1) - np.maximum(x0, y0), 0.0,
+                                        None).sum())
+        vol = common * (fr.hi[0] - fr.lo[0]) * (fr.hi[1] - fr.lo[1]) / (n * n)
+        small = min(abs(results[i].volume), abs(results[j].volume))
+        if vol > tolerance * small:
+            out.append(f"solids {parts[i][0]!r} and {parts[j][0]!r} overlap (about "
+                       f"{vol:.3g} of the smaller's {small:.3g}, from a {n}x{n} ray grid): "
+                       f"the total counts that volume twice")
+    if len(pairs) > _OVERLAP_PAIRS:
+        out.append(f"checked {_OVERLAP_PAIRS} of the {len(pairs)} pairs of solids whose "
+                   f"boxes overlap for overlapping volume")
+    return out
 
 
 def _check_scale(ps: PatchSet) -> None:

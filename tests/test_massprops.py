@@ -472,6 +472,26 @@ def test_faceted_box_with_a_face_repaired_by_the_reader():
     assert abs(p.total.volume - 240.0) <= p.total.error_estimate["volume"]
 
 
+@pytest.mark.parametrize("shift, overlap", [(0.5, 0.5), (1.0, 0.0), (3.0, 0.0)])
+def test_overlapping_solids_are_flagged(shift, overlap):
+    # Two unit cubes, shifted along x by 0.5 (half of each is common: the total counts it
+    # twice), by 1 (touching: nothing common) and by 3 (apart)
+    from solidray.patchset import PatchSet
+    from solids import cube
+    cp = np.concatenate([cube(), cube(lo=(shift, 0.0, 0.0))])
+    ps = PatchSet(cp, np.repeat([0, 1], 6), np.full(12, -1), np.ones(12, np.int8),
+                  np.tile([0.0, 1.0, 0.0, 1.0], (12, 1)))
+    p = mass_properties(ps, 1e-4)
+    flagged = [w for w in p.warnings if "overlap" in w]
+    if overlap:
+        (w,) = flagged
+        common = float(w.split("about ")[1].split(" ")[0])
+        assert abs(common - overlap) < 0.05 * overlap
+        assert abs(p.total.volume - 2.0) <= p.total.error_estimate["volume"]   # summed
+    else:
+        assert flagged == []
+
+
 def test_small_parts_far_apart_in_an_assembly(tmp_path):
     # Two 10 mm cylinders 5000 mm apart.  When the fit tolerance was relative to the
     # assembly (5010 mm), each cylinder's side was fitted to 5e-4 mm at 1e-4 (3e-5 of its
