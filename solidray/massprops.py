@@ -1892,6 +1892,9 @@ class MassProperties:
     repair_config : KernelConfig or None
         The deeper chip that re-cast the rays ``config`` left in doubt
         (:func:`repair_config`), None if there was none.
+    file_unit : str or None
+        The length unit a STEP file declares ('inch', 'metre', ...; its values are
+        converted to ``unit`` on reading); None for arrays.
     """
 
     solids: list
@@ -1906,9 +1909,11 @@ class MassProperties:
     warnings: list = field(default_factory=list)
     import_seconds: float = 0.0
     repair_config: KernelConfig | None = None
+    file_unit: str | None = None
 
     def as_dict(self) -> dict:
-        return {"file": self.file, "unit": self.unit, "tolerance": self.tolerance,
+        return {"file": self.file, "unit": self.unit, "file_unit": self.file_unit,
+                "tolerance": self.tolerance,
                 "density": self.density, "seconds": self.seconds,
                 "direction": [float(x) for x in self.direction],
                 "solids": [s.as_dict() for s in self.solids], "total": self.total.as_dict(),
@@ -1984,7 +1989,8 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 
 def _prepare(source, solid, tolerance):
     """(list of (name, spans source, PatchSet, face -> (fit error, edge gap)), unit, file,
-    warnings, import s, per part its fit tolerance relative to its own diagonal or None).
+    warnings, import s, per part its fit tolerance relative to its own diagonal or None,
+    the length unit the file declares or None).
 
     A path is imported with the fit tolerance that ``tolerance`` asks for
     (:func:`solidray.tolerances.fit_tolerance_rel`)."""
@@ -2013,7 +2019,8 @@ def _prepare(source, solid, tolerance):
         fit_rel = [float(sm.tolerance) / float(sm.length_scale)
                    if hasattr(sm, "tolerance") and hasattr(sm, "length_scale") else None
                    for _, sm, _, _ in out]
-        return out, getattr(model, "unit", "mm"), file, warnings, import_s, fit_rel
+        unit = getattr(model, "unit", "mm")
+        return out, unit, file, warnings, import_s, fit_rel, getattr(model, "file_unit", None)
     if isinstance(source, PatchSet):
         ps = source
     else:
@@ -2029,7 +2036,7 @@ def _prepare(source, solid, tolerance):
         sub = PatchSet(sub.control_points, np.zeros(len(sub), np.int64), sub.face, sub.sign,
                        sub.param_map)
         out.append((names[i], sub, sub, lambda f: (0.0, 0.0)))
-    return out, "", file, warnings, import_s, [None] * len(out)
+    return out, "", file, warnings, import_s, [None] * len(out), None
 
 
 def _select(names, wanted, paths):
@@ -2101,7 +2108,8 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     tolerance = _check_positive("tolerance", tolerance)
     density = _check_positive("density", density)
     t_start = time.perf_counter()
-    parts, unit, file, warnings, import_s, fit_rel = _prepare(source, solid, tolerance)
+    parts, unit, file, warnings, import_s, fit_rel, file_unit = _prepare(source, solid,
+                                                                         tolerance)
     t_start = time.perf_counter()
     cfg = kernel_config(tolerance, refine=refine) if config is None else config
     # The chip's shallow default leaves the odd grazing ray inconsistent; those are cast
@@ -2187,7 +2195,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     if progress is not None:
         progress(1.0, "done")
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
-                          DIRECTION.copy(), cfg, warnings, import_s, rcfg)
+                          DIRECTION.copy(), cfg, warnings, import_s, rcfg, file_unit)
 
 
 #: Rays per side of the grid that looks for overlapping solids, and the most pairs checked.

@@ -727,8 +727,10 @@ def test_cli_json_round_trip(commands, capsys):
     out = capsys.readouterr().out
     assert rc == 0
     doc = json.loads(out)
-    assert set(doc) >= {"file", "unit", "tolerance", "seconds", "solids", "total"}
-    assert doc["unit"] == "mm" and doc["tolerance"] == 3e-2
+    assert set(doc) >= {"file", "unit", "file_unit", "tolerance", "seconds", "solids",
+                        "total"}
+    assert doc["unit"] == "mm" and doc["file_unit"] == "millimetre"
+    assert doc["tolerance"] == 3e-2
     assert [s["name"] for s in doc["solids"]] == ["base", "post"]
     for s in doc["solids"] + [doc["total"]]:
         assert set(s) >= {"name", "volume", "mass", "center_of_mass", "inertia",
