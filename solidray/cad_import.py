@@ -266,6 +266,7 @@ class Model:
     _occt_faces: list = field(default=None, repr=False, compare=False)
     _occt_solids: list = field(default=None, repr=False, compare=False)
     _trim: tuple = field(default=None, repr=False, compare=False)
+    _band: tuple = field(default=None, repr=False, compare=False)
 
     def __getstate__(self):
         # OCCT handles do not pickle: ship the numpy data only
@@ -320,8 +321,7 @@ class Model:
 
     def _face_tolerances(self):
         """(F,) float: per face, its solid's :meth:`edge_bands` (mm)."""
-        solid = np.array([f.solid for f in self.faces], np.int64)
-        return self.edge_bands()[solid] if solid.size else np.zeros(0)
+        return self._bands()[1]
 
     def edge_bands(self):
         """(S,) float: per solid, how far apart its faces may be at their edges (mm): its
@@ -329,10 +329,18 @@ class Model:
         that is larger.  Trims and grouping widen each face's edges by it, so that a ray
         through an edge meets both faces (and grouping merges the two) rather than
         slipping between them."""
-        band = np.array([s.tolerance for s in self.solids], float)
-        for f in self.faces:
-            band[f.solid] = max(band[f.solid], f.edge_gap)
-        return band
+        return self._bands()[0]
+
+    def _bands(self):
+        """(per solid (S,), per face (F,)) edge bands, computed once: every cast's trim
+        test and grouping ask for them."""
+        if self._band is None:
+            band = np.array([s.tolerance for s in self.solids], float)
+            solid = np.array([f.solid for f in self.faces], np.int64)
+            if solid.size:
+                np.maximum.at(band, solid, np.array([f.edge_gap for f in self.faces]))
+            self._band = (band, band[solid] if solid.size else np.zeros(0))
+        return self._band
 
     @property
     def edge_band(self) -> float:
@@ -1019,9 +1027,8 @@ def edge_gap(edge, c2d, surf, small) -> float:
     ``small`` (mm: the trims' chord tolerance, below which no distance matters), the
     distance to the nearest point of C (a pcurve running the other way, as on a face whose
     orientation OCCT's reader repaired with an edge tolerance as long as the edge, is as
-    close to C as it looks); an edge
-    that is not SameParameter gets its OCCT tolerance, which bounds the distance, and a
-    degenerate one (a pole) 0.
+    close to C as it looks); an edge that is not SameParameter gets its OCCT tolerance,
+    which bounds the distance, and a degenerate one (a pole) 0.
 
     A CAD system may leave its faces apart by up to its edge tolerance (a sewn model's
     1e-2 mm, say) and still call the solid closed: the solid is then only defined to
@@ -1575,9 +1582,9 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
 
     scale = length_scale(_bbox_corners([it.shape for it in good]))
     rel = None if tolerance is not None else float(relative_tolerance)
-    for t in ([float(tolerance)] if tolerance is not None else [rel * scale]):
-        if not (t > 0.0 and math.isfinite(t)):
-            raise CadImportError(f"{path}: fit tolerance must be positive, got {t}")
+    t = float(tolerance) if tolerance is not None else rel * scale
+    if not (t > 0.0 and math.isfinite(t)):
+        raise CadImportError(f"{path}: fit tolerance must be positive, got {t}")
 
     solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
     for it in good:

@@ -892,11 +892,12 @@ class InconsistentSolidError(ValueError):
     """The rays cross a solid's surface inconsistently too often for it to bound a solid.
 
     Raised by :func:`integrate_rays` (and so :func:`mass_properties`) when more of the
-    rays stay inconsistent, after every re-cast, than ``tolerances.MASSPROPS_INCONSISTENT_MIN``
-    and they stand for more of the projection plane than ``MASSPROPS_INCONSISTENT_AREA``:
-    an open shell, inverted faces, a surface that crosses itself, or faces misread on
-    import, where the volume is not defined.  (Rays that slip through gaps at edges are
-    confined to thin bands, charged in the estimate and only warned about.)  Attributes ``inconsistent``, ``rays`` and
+    rays stay inconsistent, after every re-cast, than
+    ``tolerances.MASSPROPS_INCONSISTENT_MIN`` and they stand for more of the projection
+    plane than ``MASSPROPS_INCONSISTENT_AREA``: an open shell, inverted faces, a surface
+    that crosses itself, or faces misread on import, where the volume is not defined.
+    (Rays that slip through gaps at edges are confined to thin bands, charged in the
+    estimate and only warned about.)  Attributes ``inconsistent``, ``rays`` and
     ``reasons`` (dict reason -> rays).
     """
 
@@ -913,7 +914,7 @@ class EmptySolidError(ValueError):
     Raised by :func:`integrate_rays` (and so :func:`mass_properties`) when the coarse
     pass's volume is at most ``tolerances.MASSPROPS_MIN_VOLUME_REL`` of the box: a shell
     of coincident faces, a sheet, or a solid so thin along every ray that none of the
-    first ~2900 rays sees its inside.  Its relative tolerance would be relative to
+    first pass's rays (~650) sees its inside.  Its relative tolerance would be relative to
     nothing, and refining chased the floor to the ray budget.
     """
 
@@ -929,9 +930,11 @@ def _check_consistent(counts):
         return
     reasons = {r: int(c) for r, c in zip(_REASONS, counts["reasons"]) if c}
     why = ", ".join(f"{r}: {c}" for r, c in reasons.items())
+    share = counts["bad_area"] / counts["plane_area"]
     raise InconsistentSolidError(
         f"{bad} of {rays} rays cross its surface inconsistently even after re-casting "
-        f"({why}): its patches do not bound a closed, "
+        f"({why}; standing for {share:.2g} of its projection): its patches do not bound a "
+        f"closed, "
         f"outward-oriented solid (an open shell, inverted faces, a surface that crosses "
         f"itself, or faces misread on import), so its mass properties are not defined",
         bad, rays, reasons)
@@ -1956,31 +1959,37 @@ def _solid_result(name, m, errors, frame, density, refine, **counts) -> SolidPro
 # Fit term
 
 
-def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
-    """(10,) float: moment bounds from the CAD fit: per face, area x fit error x |y|^k.
+def _face_fit_bounds(patches: PatchSet, face_errors, frame: RayFrame):
+    """(k, 10) float: moment bounds from per-face distances: per face, area x distance x
+    |y|^j, for each of the k columns of ``face_errors`` ((F, k) float, indexed by
+    ``patches.face``; a patch of no face (-1) counts 0): the fit error and the edge gap.
 
     Area is the patches' (which cover the face's whole (u, v) box, so it bounds the
     trimmed face's); |a|, |b|, |t| are the largest over the face's control points.
     """
     cp = patches.control_points
+    face_errors = np.asarray(face_errors, float).reshape(-1, np.shape(face_errors)[-1])
+    k = face_errors.shape[1]
     if cp.shape[0] == 0:
-        return np.zeros(10)
+        return np.zeros((k, 10))
     g, w = _gauss(4)
     P = cp.shape[0]
     # 4 x 4 Gauss rule on every patch's tensor grid
     _, Su, Sv = grid_derivatives(cp, g, g)
     area = (np.linalg.norm(np.cross(Su, Sv), axis=-1) * np.outer(w, w)).reshape(P, 16).sum(axis=1)
-    err = np.asarray([fit_error_of_face(f) for f in patches.face], float)
+    face = np.asarray(patches.face, np.int64)
+    err = np.zeros((P, k))
+    on = face >= 0
+    err[on] = face_errors[face[on]]
     loc = np.abs((cp.reshape(P, 16, 3) - frame.center) @ frame.axes.T)
     # (P, 3): max |a|, |b|, |t| about c (over a (P, 3, 16) copy: numpy reduces a middle
     # axis slowly)
     ext = np.ascontiguousarray(loc.transpose(0, 2, 1)).max(axis=2)
     ta = ext[:, 2]
-    dA = area * err
     A, B = ext[:, 0], ext[:, 1]
-    rows = np.column_stack([dA, A * dA, B * dA, ta * dA, A * A * dA, B * B * dA, ta * ta * dA,
-                            A * B * dA, A * ta * dA, B * ta * dA])
-    return rows.sum(axis=0)
+    weights = np.column_stack([np.ones(P), A, B, ta, A * A, B * B, ta * ta, A * B, A * ta,
+                               B * ta])                          # (P, 10)
+    return (area[:, None] * err).T @ weights
 
 
 # ---------------------------------------------------------------------------------------
@@ -1988,9 +1997,9 @@ def _face_fit_bounds(patches: PatchSet, fit_error_of_face, frame: RayFrame):
 
 
 def _prepare(source, solid, tolerance):
-    """(list of (name, spans source, PatchSet, face -> (fit error, edge gap)), unit, file,
-    warnings, import s, per part its fit tolerance relative to its own diagonal or None,
-    the length unit the file declares or None).
+    """(list of (name, spans source, PatchSet, per face (fit error, edge gap) (F, 2)),
+    unit, file, warnings, import s, per part its fit tolerance relative to its own
+    diagonal or None, the length unit the file declares or None).
 
     A path is imported with the fit tolerance that ``tolerance`` asks for
     (:func:`solidray.tolerances.fit_tolerance_rel`)."""
@@ -2012,9 +2021,9 @@ def _prepare(source, solid, tolerance):
         out = []
         for i in idx:
             sm = model.solid_model(i)
-            fe = [(f.fit_error, getattr(f, "edge_gap", 0.0)) for f in sm.faces]
-            out.append((names[i], sm, sm.patches,
-                        (lambda f, fe=fe: fe[f] if f >= 0 else (0.0, 0.0))))
+            fe = np.array([(f.fit_error, getattr(f, "edge_gap", 0.0)) for f in sm.faces],
+                          float).reshape(-1, 2)
+            out.append((names[i], sm, sm.patches, fe))
         # each solid's fit tolerance relative to its own diagonal, as it was fitted
         fit_rel = [float(sm.tolerance) / float(sm.length_scale)
                    if hasattr(sm, "tolerance") and hasattr(sm, "length_scale") else None
@@ -2035,8 +2044,18 @@ def _prepare(source, solid, tolerance):
         sub = ps.subset(ps.solid == i)
         sub = PatchSet(sub.control_points, np.zeros(len(sub), np.int64), sub.face, sub.sign,
                        sub.param_map)
-        out.append((names[i], sub, sub, lambda f: (0.0, 0.0)))
+        out.append((names[i], sub, sub, np.zeros((0, 2))))
     return out, "", file, warnings, import_s, [None] * len(out), None
+
+
+def _coarse_fit_note(fit_rel) -> str:
+    """What to say of a solid fitted to ``fit_rel`` of its size (or None) when rays slip
+    between its faces: a fit much coarser than solidray's own opens such gaps (a cap's
+    trim band reaching past its fitted side); '' otherwise."""
+    if not fit_rel or fit_rel <= 2.0 * tolerances.FIT_TOLERANCE_MAX_REL:
+        return ""
+    return (f"its faces were fitted coarsely ({fit_rel:.2g} of its size: import with "
+            f"relative_tolerance <= {tolerances.FIT_TOLERANCE_MAX_REL:.2g})")
 
 
 def _select(names, wanted, paths):
@@ -2126,33 +2145,25 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
         try:
-            frame, _, fit, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
+            frame, _, fixed, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
                                                  threads, volume_only=volume_only,
                                                  max_rays=max_rays, progress=prog)
         except InconsistentSolidError as e:
-            hint = ""
-            if fit_rel[k] and fit_rel[k] > 2.0 * tolerances.FIT_TOLERANCE_MAX_REL:
-                # A coarse fit opens gaps between faces that rays slip through (a cap's
-                # trim band reaching past its fitted side): name it, it may be the cause
-                hint = (f"; or its faces were fitted too coarsely ({fit_rel[k]:.2g} of its "
-                        f"size; import with relative_tolerance <= "
-                        f"{tolerances.FIT_TOLERANCE_MAX_REL:.2g})")
-            raise InconsistentSolidError(f"solid {name!r}: {e}{hint}", e.inconsistent,
-                                         e.rays, e.reasons) from None
+            hint = _coarse_fit_note(fit_rel[k])
+            raise InconsistentSolidError(
+                f"solid {name!r}: {e}" + (f"; or {hint}" if hint else ""), e.inconsistent,
+                e.rays, e.reasons) from None
         except EmptySolidError as e:
             raise EmptySolidError(f"solid {name!r}: {e}") from None
         errors = dict(q.errors)
-        errors.update(fit)
+        errors.update(fixed)
         if q.inconsistent > max(tolerances.MASSPROPS_INCONSISTENT_MIN,
                                 tolerances.MASSPROPS_INCONSISTENT_SHARE * q.rays):
-            coarse = ""
-            if fit_rel[k] and fit_rel[k] > 2.0 * tolerances.FIT_TOLERANCE_MAX_REL:
-                coarse = (f"; they were fitted coarsely ({fit_rel[k]:.2g} of its size: import "
-                          f"with relative_tolerance <= {tolerances.FIT_TOLERANCE_MAX_REL:.2g})")
+            hint = _coarse_fit_note(fit_rel[k])
             warnings.append(f"{name}: {q.inconsistent} of {q.rays} rays stayed inconsistent "
                             f"(charged in the error estimate's 'inconsistent' term): its "
                             f"faces leave gaps at their edges, or its shell is not closed"
-                            + coarse)
+                            + (f"; {hint}" if hint else ""))
         res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays,
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
@@ -2270,15 +2281,15 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                       volume_only=False, max_rays=None, progress=None):
     """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
     each) and :class:`QuadratureResult`, as :func:`mass_properties` computes them
-    (``src, ps, fit_of`` a part of :func:`_prepare`, ``cfg, rcfg`` the chip's and the
-    repair casts' configurations)."""
+    (``src, ps, fit_of`` a part of :func:`_prepare`, ``fit_of`` its (F, 2) per-face fit
+    errors and edge gaps; ``cfg, rcfg`` the chip's and the repair casts' configurations)."""
     _check_scale(ps)
     frame = ray_frame(ps.control_points)
     one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
     cast = _make_caster(one, cfg, refine, threads, rcfg)
     # The fit's error and the CAD model's own gaps at its edges: area x distance per face
-    fixed = {"fit": _face_fit_bounds(ps, lambda f: fit_of(f)[0], frame),
-             "gaps": _face_fit_bounds(ps, lambda f: fit_of(f)[1], frame)}
+    fit, gaps = _face_fit_bounds(ps, fit_of, frame)
+    fixed = {"fit": fit, "gaps": gaps}
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"])
     return frame, cast, fixed, q

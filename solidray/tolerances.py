@@ -357,8 +357,12 @@ MASSPROPS_INCONSISTENT_SHARE = 1e-3
 #: missing or inverted face, or a self-crossing surface, spoils an area, while rays that
 #: slip through gaps at edges (a CAD model sewn at 1e-2 mm, a coarse fit) lie in bands
 #: that shrink with the cells around them, are charged their chord and warned about
-#: (above MASSPROPS_INCONSISTENT_SHARE), not refused.  Measured in session 12 at 1e-4
-#: (budget 300k rays): the open cube 0.90 of the plane, the inverted one 2.45, the
+#: (above MASSPROPS_INCONSISTENT_SHARE), not refused.  A refusal states the share: at
+#: 1e-4, the open cube of test_not_a_solid_is_refused 0.30 (after 3169 rays), the
+#: inverted one 0.48 (657), ``solidray massprops models/bad/self_intersecting.step
+#: --tolerance 1e-4`` 0.19 (657).  Measured in session 12 at 1e-4 with the refusal off
+#: (a scratch run, budget 300k rays; the hunt files are not in the repository): the open
+#: cube 0.90 of the plane, the inverted one 2.45, the
 #: self-crossing sweep (models/bad) 0.95, each from the first 657 rays; valid solids whose
 #: faces leave gaps: a box with its top lifted 3e-3 mm and sewn 9e-5, a cylinder with a
 #: 2.5e-3 mm gap round both rims 4.4e-3, a chamfered 48-gon prism whose edges miss by
