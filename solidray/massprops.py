@@ -57,8 +57,9 @@ are split until the rest would be ``MASSPROPS_SPLIT_GOAL`` of what the budget al
 leaves whose rays
 (own and children's) do not all cross the same sequence of faces with the same entry/exit
 pattern are split regardless while larger than ``2**-STRUCTURE_LEVELS`` of the plane
-(this is what catches a feature that the coarse rays straddle by luck).  All cells of a
-round are cast in one batch through one BVH.
+and their whole content (area x the box's chord) exceeds the volume's tolerance (this is
+what catches a feature that the coarse rays straddle by luck; a coarse tolerance does not
+need it).  All cells of a round are cast in one batch through one BVH.
 
 Tolerance
 ---------
@@ -1404,10 +1405,10 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             bare[sel[model_kind[sel] == 0]] = True
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
-        # (an unmodelled cell only while its whole content, area x the box's chord, could
-        # still exceed the volume's tolerance: a coarse tolerance does not need them)
+        # (either only while its whole content, area x the box's chord, could still exceed
+        # the volume's tolerance: a coarse tolerance does not need them)
         content = span[0] * span[1] / (nx * ny * 4.0 ** L) * chord
-        force = (~same & (L + 1 < struct_level)) | (
+        force = (~same & (L + 1 < struct_level) & (content > tolerance * scale[0])) | (
             bare & (L + 1 < bare_level) & (content > tolerance * scale[0]))
         # Child-corner rays that no value ray agrees with (fixed once the children are
         # cast; a leaf whose rays and corners all agree has none)

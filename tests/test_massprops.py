@@ -644,6 +644,23 @@ def test_model_coarse_against_occt(name):
                 assert e2[k] <= est2[k], (name, i, k)
 
 
+@pytest.mark.parametrize("name", ["cylinder", "box_with_holes", "loft"])
+def test_coarse_tolerance_casts_only_what_it_needs(name):
+    """At 0.1 the structure splits down to 2**-MASSPROPS_STRUCTURE_LEVELS of the plane are
+    left out (a cell that could not hold the tolerance's worth of volume need not be cut
+    up): the first round's ~3.2k rays do (they cast ~22k before, as many as 1e-2), and the
+    estimate still bounds the error against OCCT."""
+    model = load_step(MODELS / REF["models"][name]["file"])
+    mp = mass_properties(model, 1e-1)
+    coarse = mass_properties(model, 1e-2)
+    assert mp.total.rays < 6000 < coarse.total.rays
+    V, c, I = occt_ref(name)
+    err, est, rel = check_against(mp.total, V, c, I, model.length_scale)
+    for k in err:
+        assert err[k] <= est[k], (name, k, err[k], est[k])
+    assert rel["volume"] <= 1e-1 and rel["center_of_mass"] <= 1e-1
+
+
 # Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
 # `python bench/massprops.py` (2-core machine, session 10, e028766): 0.6-4.8 s per model
 # (loft 11.2 s); 11 of the 16 converge, the actual errors meet the targets on all 16 (vase and
