@@ -1301,10 +1301,19 @@ def nested_length_unit(path: str):
     it still does), so load_step refuses it rather than return wrong numbers.
     """
     with open(path, "rb") as fh:
-        text = fh.read()
+        return _nested_length_unit(fh.read())
+
+
+def _entities(text: bytes) -> dict:
+    """``{id: body}`` of a STEP file's DATA entities (bytes, as written)."""
+    return {int(m.group(1)): m.group(2) for m in _ENTITY.finditer(text)}
+
+
+def _nested_length_unit(text: bytes, ents=None):
+    """:func:`nested_length_unit` of the file's bytes."""
     if text.count(b"CONVERSION_BASED_UNIT") < 2:
         return None
-    ents = {int(m.group(1)): m.group(2) for m in _ENTITY.finditer(text)}
+    ents = _entities(text) if ents is None else ents
     units = {}   # length conversion-based units: id -> (name, id of the factor's measure)
     for k, body in ents.items():
         if b"CONVERSION_BASED_UNIT" in body and b"LENGTH_UNIT" in body:
@@ -1319,6 +1328,117 @@ def nested_length_unit(path: str):
     return None
 
 
+def _arguments(body: bytes, keyword: bytes):
+    """Top-level arguments of ``keyword(...)`` in an entity body (bytes, stripped), or
+    None where the keyword is not there as a call."""
+    m = re.search(rb"(?<![A-Z0-9_])" + keyword + rb"\s*\(", body)
+    if m is None:
+        return None
+    args, depth, start, quoted = [], 0, m.end(), False
+    for i in range(m.end(), len(body)):
+        c = body[i:i + 1]
+        if c == b"'":
+            quoted = not quoted
+        elif quoted:
+            continue
+        elif c == b"(":
+            depth += 1
+        elif c == b")":
+            if depth == 0:
+                args.append(body[start:i].strip())
+                return args
+            depth -= 1
+        elif c == b"," and depth == 0:
+            args.append(body[start:i].strip())
+            start = i + 1
+    return None
+
+
+def _direction(ents, ref: bytes):
+    """The (3,) float of a DIRECTION entity ``#id``, None for ``$`` or a malformed one."""
+    m = re.fullmatch(rb"#(\d+)", ref)
+    if m is None:
+        return None
+    body = ents.get(int(m.group(1)), b"")
+    nums = re.search(rb"DIRECTION\s*\([^,]*,\s*\(([^)]*)\)", body)
+    if nums is None:
+        return None
+    try:
+        v = np.array([float(x) for x in nums.group(1).split(b",")])
+    except ValueError:
+        return None
+    return v if v.shape == (3,) and np.all(np.isfinite(v)) and np.any(v != 0.0) else None
+
+
+def _base_axis(a1, a2, a3):
+    """ISO 10303-42's ``base_axis(3, axis1, axis2, axis3)``: the operator's axes (rows),
+    axis3 first, then axis1 and axis2 made orthogonal to it in turn (a None axis takes its
+    default).  They can be left-handed: axis2 is projected, not recomputed."""
+    def unit(v):
+        return v / np.linalg.norm(v)
+    d1 = unit(a3) if a3 is not None else np.array([0.0, 0.0, 1.0])
+    # first_proj_axis: axis1 (or a default not along d1) less its part along d1
+    if a1 is None:
+        a1 = np.array([1.0, 0.0, 0.0]) if abs(d1[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    d2 = unit(a1 - (a1 @ d1) * d1)
+    # second_proj_axis: axis2 (or d1 x d2) less its parts along d1 and d2
+    v = np.cross(d1, d2) if a2 is None else a2
+    v = v - (v @ d1) * d1 - (v @ d2) * d2
+    return np.array([d2, unit(v), d1])
+
+
+def non_rigid_placement(path: str):
+    """``(entity id, what it does)`` of the first CARTESIAN_TRANSFORMATION_OPERATOR_3D in
+    the file that is not a rigid motion (a scale other than 1, a mirror: left-handed axes,
+    or a non-uniform one), else None.
+
+    Such an operator can place an assembly instance (in place of an
+    ITEM_DEFINED_TRANSFORMATION) or a mapped item.  OCCT's reader (7.9,
+    StepToGeom::MakeTransformation3d) builds a right-handed frame from axis1 and axis3 and
+    ignores axis2 and the scale: a helper's hunt (session 12) read a mirrored instance as a
+    180-degree rotation and a scale of 2 as none, 8x the volume off, with OCCT's own
+    values agreeing, so load_step refuses the file rather than return wrong numbers.
+    """
+    with open(path, "rb") as fh:
+        return _non_rigid_placement(fh.read())
+
+
+def _non_rigid_placement(text: bytes, ents=None):
+    """:func:`non_rigid_placement` of the file's bytes."""
+    key = b"CARTESIAN_TRANSFORMATION_OPERATOR"
+    if key not in text:
+        return None
+    ents = _entities(text) if ents is None else ents
+    for k, body in sorted(ents.items()):
+        if key + b"_3D" not in body:
+            continue
+        if b"NON_UNIFORM" in body:
+            return k, "scales unevenly"
+        op = _arguments(body, key)
+        if op is not None:
+            # complex form: (name, description,) axis1, axis2, local_origin, scale in the
+            # supertype, axis3 in the _3D partial entity
+            a3 = _arguments(body, key + b"_3D")
+            fields = op[-4:] + (a3[-1:] if a3 else [b"$"])
+        else:
+            fields = (_arguments(body, key + b"_3D") or [])[-5:]
+        if len(fields) != 5:
+            continue
+        a1, a2, _, sc, a3 = fields
+        try:
+            scale = 1.0 if sc == b"$" else float(sc)
+        except ValueError:
+            continue
+        if not math.isclose(scale, 1.0, rel_tol=1e-9):
+            return k, f"scales by {scale:g}"
+        dirs = [_direction(ents, a) for a in (a1, a2, a3)]
+        if any(d is None and a != b"$" for d, a in zip(dirs, (a1, a2, a3))):
+            continue
+        if np.linalg.det(_base_axis(*dirs)) < 0.0:
+            return k, "mirrors (its axes are left-handed)"
+    return None
+
+
 _UNIT_NAMES = {"MILLIMETRE": "millimetre", "MILLIMETER": "millimetre", "MM": "millimetre",
                "METRE": "metre", "METER": "metre", "M": "metre", "INCH": "inch",
                "IN": "inch", "FOOT": "foot", "FT": "foot", "CENTIMETRE": "centimetre",
@@ -1328,16 +1448,80 @@ _UNIT_NAMES = {"MILLIMETRE": "millimetre", "MILLIMETER": "millimetre", "MM": "mi
                "MILE": "mile", "NANOMETRE": "nanometre", "NANOMETER": "nanometre"}
 
 
+#: Millimetres per unit of the names above.
+_UNIT_MM = {"millimetre": 1.0, "metre": 1e3, "inch": 25.4, "foot": 304.8, "centimetre": 10.0,
+            "micrometre": 1e-3, "kilometre": 1e6, "mile": 1609344.0, "nanometre": 1e-6}
+
+#: SI prefixes (ISO 10303-41 si_prefix) as powers of ten.
+_SI_PREFIX = {b"EXA": 18, b"PETA": 15, b"TERA": 12, b"GIGA": 9, b"MEGA": 6, b"KILO": 3,
+              b"HECTO": 2, b"DECA": 1, b"DECI": -1, b"CENTI": -2, b"MILLI": -3,
+              b"MICRO": -6, b"NANO": -9, b"PICO": -12, b"FEMTO": -15, b"ATTO": -18}
+
+
+def _length_unit_factors(text: bytes, ents=None) -> dict:
+    """``{NAME (upper case): millimetres}`` of the file's length CONVERSION_BASED_UNITs
+    whose factor is a LENGTH_MEASURE_WITH_UNIT in an SI unit (what OCCT's reader applies;
+    the nested ones are :func:`nested_length_unit`'s)."""
+    if b"CONVERSION_BASED_UNIT" not in text:
+        return {}
+    ents = _entities(text) if ents is None else ents
+    out = {}
+    for body in ents.values():
+        if b"CONVERSION_BASED_UNIT" not in body or b"LENGTH_UNIT" not in body:
+            continue
+        m = re.search(rb"CONVERSION_BASED_UNIT\s*\(\s*'([^']*)'\s*,\s*#(\d+)", body)
+        if m is None:
+            continue
+        measure = ents.get(int(m.group(2)), b"")
+        # (the value typed, LENGTH_MEASURE(25.4), or bare, 25.4: both are written)
+        v = re.search(rb"MEASURE_WITH_UNIT\s*\(\s*(?:[A-Z_]+\s*\(\s*)?([-+0-9.EeDd]+)\s*\)?"
+                      rb"\s*,\s*#(\d+)", measure)
+        if v is None:
+            continue
+        si = re.search(rb"SI_UNIT\s*\(\s*(\$|\.([A-Z]+)\.)\s*,\s*\.METRE\.\s*\)",
+                       ents.get(int(v.group(2)), b""))
+        if si is None:
+            continue
+        try:
+            value = float(v.group(1).replace(b"D", b"E").replace(b"d", b"e"))
+        except ValueError:
+            continue
+        power = 0 if si.group(2) is None else _SI_PREFIX.get(si.group(2))
+        if power is None or not (math.isfinite(value) and value > 0.0):
+            continue
+        out[m.group(1).decode("latin-1").strip().upper()] = value * 10.0 ** power * 1e3
+    return out
+
+
+def _unit_labels(raw_names, factors) -> tuple:
+    """The file's unit names for people, and warnings: a conversion-based unit whose
+    factor is not its name's (an INCH defined as 10 mm) is labelled with its factor,
+    which is what the reader applies."""
+    labels, warnings = [], []
+    for raw in raw_names:
+        name = _UNIT_NAMES.get(raw.upper(), raw.lower())
+        f = factors.get(raw.upper())
+        std = _UNIT_MM.get(name)
+        if f is not None and (std is None or not math.isclose(f, std, rel_tol=1e-6)):
+            if std is not None:
+                warnings.append(f"the file's length unit {raw!r} is defined as {f:.6g} mm, "
+                                f"not {std:.6g} mm; its lengths are read as the file "
+                                f"defines them")
+            name = f"{name} ({f:.6g} mm)"
+        if name and name not in labels:
+            labels.append(name)
+    return labels, warnings
+
+
 def _file_unit(reader):
-    """Length unit(s) the file declares, normalised ('inch', 'metre', 'millimetre')."""
+    """Length unit names the file declares, as written (:func:`_unit_labels` names them)."""
     lengths, angles, solid_angles = (TColStd_SequenceOfAsciiString() for _ in range(3))
     reader.FileUnits(lengths, angles, solid_angles)
     names = []
     for i in range(1, lengths.Length() + 1):
         raw = lengths.Value(i).ToCString().strip().strip(".")
-        name = _UNIT_NAMES.get(raw.upper(), raw.lower())
-        if name and name not in names:
-            names.append(name)
+        if raw and raw not in names:
+            names.append(raw)
     return names
 
 
@@ -1490,7 +1674,7 @@ def read_step(path: str, messages=None):
 
     Returns
     -------
-    (shape tool, free shape labels, file units (list of str), document)
+    (shape tool, free shape labels, file unit names as written (list of str), document)
     """
     if messages is not None:
         with _occt_console(messages):
@@ -1550,12 +1734,23 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     t_start = time.perf_counter()
     path = os.fspath(path)
     check_step_file(path)
-    nested = nested_length_unit(path)
+    # What OCCT's reader gets wrong without a word, read from the file's text first
+    with open(path, "rb") as fh:
+        text = fh.read()
+    ents = _entities(text) if (b"CONVERSION_BASED_UNIT" in text
+                               or b"CARTESIAN_TRANSFORMATION_OPERATOR" in text) else {}
+    nested = _nested_length_unit(text, ents)
     if nested is not None:
         raise CadImportError(
             f"{path}: its length unit {nested[0]!r} is defined through another "
             f"conversion-based unit ({nested[1]!r}), which OCCT's reader does not apply "
             f"(it reads such a file at the wrong scale); define {nested[0]!r} in SI units")
+    odd = _non_rigid_placement(text, ents)
+    if odd is not None:
+        raise CadImportError(
+            f"{path}: its CARTESIAN_TRANSFORMATION_OPERATOR_3D #{odd[0]} {odd[1]}, which "
+            f"OCCT's reader does not apply (it reads such a placement as a rotation); "
+            f"export the placed part as geometry instead")
     warnings = []
     try:
         occt = []
@@ -1567,6 +1762,8 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     except Exception as exc:  # OCCT failures must not leak as other exception types
         raise CadImportError(f"{path}: OCCT failed while reading "
                              f"({type(exc).__name__}: {_one_line(exc)})") from None
+    units, unit_notes = _unit_labels(units, _length_unit_factors(text, ents))
+    warnings += unit_notes
     file_unit = units[0] if units else "unknown"
     if len(units) > 1:
         warnings.append(f"file declares several length units {units}; all converted to mm")

@@ -519,6 +519,94 @@ def test_nested_length_unit_is_refused(tmp_path):
         load_step(path)
 
 
+def test_unit_named_against_its_factor_is_labelled_by_the_factor(tmp_path):
+    # An INCH defined as 10 mm (a helper's hunt): OCCT applies the file's factor, so the
+    # lengths are right as the file defines them, but the unit was reported as "inch"
+    text = (MODELS / "shelled_box.step").read_text()          # written in inches
+    assert "#310 = LENGTH_MEASURE_WITH_UNIT(25.4,#311);" in text
+    path = tmp_path / "ten_mm_inch.step"
+    path.write_text(text.replace("#310 = LENGTH_MEASURE_WITH_UNIT(25.4,#311);",
+                                 "#310 = LENGTH_MEASURE_WITH_UNIT(LENGTH_MEASURE(10.),#311);"))
+    m, ref = load_step(path), load_step(MODELS / "shelled_box.step")
+    assert ref.file_unit == "inch" and not any("defined as" in w for w in ref.warnings)
+    assert m.file_unit == "inch (10 mm)"
+    assert any("'INCH' is defined as 10 mm, not 25.4 mm" in w for w in m.warnings)
+    assert m.length_scale == pytest.approx(ref.length_scale * 10 / 25.4, rel=1e-9)
+
+
+def _instanced_twice(path, operator=None):
+    """An asymmetric part placed twice in an XCAF assembly, the second 60 mm along x;
+    with ``operator`` (origin, axis1, axis2, axis3, scale) STEP text, the second
+    placement's ITEM_DEFINED_TRANSFORMATION is replaced by a
+    CARTESIAN_TRANSFORMATION_OPERATOR_3D with those fields (as a helper's hunt wrote it)."""
+    import re
+    import cadquery as cq
+    from OCP.STEPCAFControl import STEPCAFControl_Writer
+    from OCP.STEPControl import STEPControl_AsIs
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDocStd import TDocStd_Document
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.XCAFDoc import XCAFDoc_DocumentTool
+    from OCP.gp import gp_Trsf, gp_Vec
+    part = (cq.Workplane("XY").box(20, 10, 5).faces(">Z").workplane().center(5, 2)
+            .circle(2).extrude(6)).val().wrapped
+    doc = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
+    st = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    asm = st.NewShape()
+    label = st.AddShape(part, False)
+    st.AddComponent(asm, label, TopLoc_Location(gp_Trsf()))
+    t = gp_Trsf()
+    t.SetTranslation(gp_Vec(60, 0, 0))
+    st.AddComponent(asm, label, TopLoc_Location(t))
+    st.UpdateAssemblies()
+    w = STEPCAFControl_Writer()
+    w.Transfer(doc, STEPControl_AsIs)
+    w.Write(str(path))
+    if operator is not None:
+        s = path.read_text()
+        last = re.findall(r"(#\d+) = ITEM_DEFINED_TRANSFORMATION\('',''(,#\d+,#\d+)\);", s)[-1]
+        o, a1, a2, a3, sc = operator
+        s = s.replace(
+            f"{last[0]} = ITEM_DEFINED_TRANSFORMATION('',''{last[1]});",
+            f"{last[0]} = CARTESIAN_TRANSFORMATION_OPERATOR_3D('','','',#901,#902,#900,{sc},"
+            f"#903);\n#900 = CARTESIAN_POINT('',{o});\n#901 = DIRECTION('',{a1});\n"
+            f"#902 = DIRECTION('',{a2});\n#903 = DIRECTION('',{a3});")
+        path.write_text(s)
+    return path
+
+
+@pytest.mark.parametrize("axes, scale, refused", [
+    (("(1.,0.,0.)", "(0.,1.,0.)", "(0.,0.,1.)"), "1.", None),
+    (("(0.,1.,0.)", "(-1.,0.,0.)", "(0.,0.,1.)"), "1.", None),          # a rotation
+    (("(1.,0.,0.)", "(0.,-1.,0.)", "(0.,0.,1.)"), "1.", "mirrors"),
+    (("(-1.,0.,0.)", "(0.,-1.,0.)", "(0.,0.,-1.)"), "1.", "mirrors"),   # point inversion
+    (("(1.,0.,0.)", "(0.,1.,0.)", "(0.,0.,1.)"), "2.", "scales by 2"),
+    (("(1.,0.,0.)", "(0.,1.,0.)", "(0.,0.,1.)"), "$", None),            # scale omitted: 1
+])
+def test_non_rigid_placement_is_refused(tmp_path, axes, scale, refused):
+    # A mirror or a scale placing an assembly instance (CARTESIAN_TRANSFORMATION_OPERATOR_3D,
+    # legal STEP): OCCT's reader takes a mirror for a rotation and drops a scale (a helper's
+    # hunt, session 12: a scale of 2 read as 1, 8x the volume off, OCCT's own values
+    # agreeing), so such a file is refused; a rotation or the identity loads
+    import cadquery as cq
+    path = _instanced_twice(tmp_path / "placed.step", ("(60.,0.,0.)",) + axes + (scale,))
+    if refused is None:
+        m = load_step(path)
+        assert len(m.solids) == 2
+        # the second instance is the first moved rigidly: the same box sides, in some order
+        ext = [np.sort(np.ptp(m.solid_model(i).patches.control_points.reshape(-1, 3), axis=0))
+               for i in range(2)]
+        assert np.allclose(ext[0], ext[1], rtol=1e-9)
+        return
+    # (OCCT's own reading: both instances the same volume, so the scale or mirror is lost;
+    # if a later OCCT applies it, the refusal can go)
+    vols = [s.Volume() for s in cq.importers.importStep(str(path)).solids().vals()]
+    assert len(vols) == 2 and vols[0] == pytest.approx(vols[1], rel=1e-9)
+    with pytest.raises(CadImportError, match=f"CARTESIAN_TRANSFORMATION_OPERATOR_3D #\\d+ "
+                                             f"{refused}"):
+        load_step(path)
+
+
 def test_fit_takes_what_the_patch_limit_allows(monkeypatch):
     # A fit whose next refinement would pass the limit takes the largest part of it that
     # fits, instead of stopping (a helper's hunt: a NURBS face with weights 1/30..30 gave
