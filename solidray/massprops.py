@@ -1181,7 +1181,7 @@ class _Corners:
 
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
-                   fixed_errors=None, singular=True) -> QuadratureResult:
+                   fixed_errors=None, singular=True, probes=None) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -1209,6 +1209,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     singular : bool
         Correct cells that hold one kink or fold with a model of it
         (:func:`_singular_corrections`); needs ``ncross`` from ``cast``.
+    probes : ((m,) float, (m,) float), optional
+        Plane points beside the solid's edges (:func:`edge_probes`), cast once: a leaf
+        holding one whose structure none of its value rays has is charged for it.
 
     Returns
     -------
@@ -1331,6 +1334,18 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
+    # Edge probes, cast once (an inconsistent one is left out: it says nothing)
+    edge_pr = None
+    if probes is not None and len(probes[0]):
+        pa, pb = (np.asarray(x, float) for x in probes)
+        pres = cast(pa, pb)
+        counts["rays"] += pa.shape[0]
+        good = ~np.asarray(pres.bad, bool)
+        fine = 2.0 ** top
+        gi = np.clip(np.floor((pa - frame.lo[0]) / span[0] * nx * fine), 0, nx * fine - 1)
+        gj = np.clip(np.floor((pb - frame.lo[1]) / span[1] * ny * fine), 0, ny * fine - 1)
+        edge_pr = (_morton(gi[good].astype(np.int64), gj[good].astype(np.int64)),
+                   np.asarray(pres.sig)[good], np.asarray(pres.T)[good])
     Q0 = Q_l.rows.sum(axis=0)
     box_volume = float(np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo)
     if not Q0[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * box_volume:
@@ -1434,10 +1449,13 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # round: neighbours' finer corner rays appear)
         lv = lvl_l.rows[leaf_cell]
         can = lv + 2 <= max_level
+        edge_h = None if edge_pr is None else _edge_probe_hidden(
+            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, Tf_l.rows, top,
+            edge_pr)
         hidden, charge = _hidden_structure(
             leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
             Tf_l.rows, corners, top, kmul, frame, span, nx, ny, hidden_share,
-            probe=(leaf_phid, leaf_pdT))
+            probe=(leaf_phid, leaf_pdT), edge=edge_h)
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
         s = (leaf_err_all / scale).max(axis=1)
@@ -1580,8 +1598,194 @@ def _probe_differences(pT, vT, seen):
     return out
 
 
+def edge_probes(source, patches: PatchSet, frame: RayFrame, tolerance: float):
+    """Plane points ``(a, b)`` beside the projections of a solid's edges: where any feature
+    of it begins.
+
+    A feature that no ray of the quadtree crosses (a hole or a sealed void between the
+    rays, a slot along them) leaves no trace in its rules, its estimates or its structure
+    tests, whatever the tolerance; but every such feature is bounded by edges of the
+    B-rep, and right beside an edge, on its side, lies inside the feature.  So the plane
+    points a distance ``MASSPROPS_PROBE_OFFSET_REL`` of the diagonal from the edge's
+    projection, on both sides, are cast once as probes
+    (:func:`_edge_probe_hidden`): a leaf holding a probe whose structure none of its
+    value rays has is charged for it, like a corner probe, and split if that matters.
+
+    The edges are the faces' trim loops (``source.faces``, in each face's (u, v), taken
+    through the fitted patches); for a raw patch set without faces, the patches' own
+    boundary curves.  Points (at the middles of segments spread along a loop by 3-D
+    length) are :func:`_probe_spacing` apart along its projection, at least
+    ``MASSPROPS_PROBES_PER_LOOP`` per loop, fewer everywhere where there would be more
+    than ``MASSPROPS_PROBES_MAX`` in all.
+
+    Parameters
+    ----------
+    source : Model or PatchSet
+        The solid as :func:`solidray.grouping.spans` takes it (its ``faces``, if any).
+    patches : PatchSet
+    frame : RayFrame
+    tolerance : float
+        The relative mass tolerance (sets the spacing, :func:`_probe_spacing`).
+
+    Returns
+    -------
+    a, b : (m,) float
+    """
+    from .bezier import patch_derivatives
+
+    cp = patches.control_points
+    pm = patches.param_map
+    faces = getattr(source, "faces", None)
+    seg0, seg1 = [], []     # 3-D ends of the edge segments probed
+    per = tolerances.MASSPROPS_PROBES_PER_LOOP
+    if faces:
+        loops = []
+        for f in faces:
+            sl = f.patch_slice
+            idx = np.arange(sl.start, sl.stop)
+            if idx.size == 0:
+                continue
+            for lp in f.loops:
+                if lp.shape[0] >= 3:
+                    loops.append((idx, np.asarray(lp, float)))
+        spacing = _probe_spacing(frame, tolerance)
+        pts = []
+        for idx, lp in loops:
+            # the loop's points in 3-D through the patch holding each (u, v)
+            box = pm[idx]
+            u, v = lp[:, 0], lp[:, 1]
+            inside = ((u[:, None] >= box[None, :, 0] - 1e-12 * (1.0 + abs(box[None, :, 0])))
+                      & (u[:, None] <= box[None, :, 1] + 1e-12 * (1.0 + abs(box[None, :, 1])))
+                      & (v[:, None] >= box[None, :, 2] - 1e-12 * (1.0 + abs(box[None, :, 2])))
+                      & (v[:, None] <= box[None, :, 3] + 1e-12 * (1.0 + abs(box[None, :, 3]))))
+            k = np.argmax(inside, axis=1)
+            if not inside[np.arange(u.size), k].all():
+                continue
+            pk = box[k]
+            s_ = np.clip((u - pk[:, 0]) / np.where(pk[:, 1] > pk[:, 0], pk[:, 1] - pk[:, 0], 1.0),
+                         0.0, 1.0)
+            t_ = np.clip((v - pk[:, 2]) / np.where(pk[:, 3] > pk[:, 2], pk[:, 3] - pk[:, 2], 1.0),
+                         0.0, 1.0)
+            pts.append(patch_derivatives(cp, s_, t_, idx[k])[0])
+        # Segments spread along each loop by 3-D length: one per probe spacing of its
+        # projected length (at least MASSPROPS_PROBES_PER_LOOP), fewer everywhere where
+        # that passes MASSPROPS_PROBES_MAX in all
+        e12 = frame.axes[:2].T
+        lens = [np.linalg.norm(np.diff(P @ e12, axis=0), axis=1).sum() for P in pts]
+        want = np.array([max(per, math.ceil(x / spacing)) for x in lens], float)
+        cap = tolerances.MASSPROPS_PROBES_MAX / 2.0
+        if want.sum() > cap:
+            want = np.maximum(2.0, np.floor(want * cap / want.sum()))
+        for P, nw in zip(pts, want.astype(np.int64)):
+            L = np.linalg.norm(np.diff(P, axis=0), axis=1)
+            cum = np.concatenate([[0.0], np.cumsum(L)])
+            if not cum[-1] > 0.0:
+                continue
+            x = (np.arange(nw) + 0.5) / nw * cum[-1]
+            at = np.clip(np.searchsorted(cum, x, side="right") - 1, 0, L.size - 1)
+            f = np.clip((x - cum[at]) / np.where(L[at] > 0.0, L[at], 1.0), 0.0, 1.0)[:, None]
+            # (a point on the segment, and the segment's direction about it)
+            pt = P[at] + f * (P[at + 1] - P[at])
+            seg0.append(pt - 0.5 * (P[at + 1] - P[at]))
+            seg1.append(pt + 0.5 * (P[at + 1] - P[at]))
+    else:
+        # each patch's four boundary curves, at a quarter and three quarters of each
+        q = np.array([0.25, 0.75])
+        n = len(cp)
+        per_p = 2 if 16 * n <= tolerances.MASSPROPS_PROBES_MAX else 1
+        q = q[:per_p] if per_p == 2 else np.array([0.5])
+        h = 1e-3
+        for s_, t_ in [(q, np.zeros_like(q)), (q, np.ones_like(q)),
+                       (np.zeros_like(q), q), (np.ones_like(q), q)]:
+            ss = np.tile(s_, n)
+            tt = np.tile(t_, n)
+            ii = np.repeat(np.arange(n), s_.size)
+            along_u = bool(np.all(t_ == t_[0]) and t_[0] in (0.0, 1.0)
+                           and not np.all(s_ == s_[0]))
+            ds, dt = (h, 0.0) if along_u else (0.0, h)
+            seg0.append(patch_derivatives(cp, ss - ds, tt - dt, ii)[0])
+            seg1.append(patch_derivatives(cp, ss + ds, tt + dt, ii)[0])
+    if not seg0:
+        return np.zeros(0), np.zeros(0)
+    P0 = np.concatenate(seg0) - frame.center
+    P1 = np.concatenate(seg1) - frame.center
+    e1, e2 = frame.axes[0], frame.axes[1]
+    mid = 0.5 * (P0 + P1)
+    ta, tb = (P1 - P0) @ e1, (P1 - P0) @ e2
+    tl = np.hypot(ta, tb)
+    # (an edge along the rays projects to a point: nothing beside it to probe)
+    ok = tl > 1e-9 * np.linalg.norm(P1 - P0, axis=1)
+    ma, mb = mid[ok] @ e1, mid[ok] @ e2
+    na, nb = -tb[ok] / tl[ok], ta[ok] / tl[ok]
+    delta = tolerances.MASSPROPS_PROBE_OFFSET_REL * frame.diag
+    a = np.concatenate([ma + delta * na, ma - delta * na])
+    b = np.concatenate([mb + delta * nb, mb - delta * nb])
+    keep = (a > frame.lo[0]) & (a < frame.hi[0]) & (b > frame.lo[1]) & (b < frame.hi[1])
+    return a[keep], b[keep]
+
+
+def _probe_spacing(frame: RayFrame, tolerance: float) -> float:
+    """Plane distance between edge probes along a loop: MASSPROPS_PROBES_PER_SPACING of
+    them per value-ray spacing of the base grid's leaves (a base cell's side over
+    ``2 GAUSS_POINTS``) at tolerances up to MASSPROPS_PROBES_DENSE_TOLERANCE, fewer as
+    the square root of a coarser one (which only a larger feature can fail)."""
+    span = frame.hi - frame.lo
+    nb = tolerances.MASSPROPS_BASE_CELLS
+    side = math.sqrt(span[0] * span[1] / nb)
+    per = tolerances.MASSPROPS_PROBES_PER_SPACING * min(
+        1.0, math.sqrt(tolerances.MASSPROPS_PROBES_DENSE_TOLERANCE / tolerance))
+    return side / (2 * GAUSS_POINTS) / per
+
+
+def _morton(i, j):
+    """(n,) int64 Z-order keys of grid points ``(i, j)`` (non-negative, < 2**31 each)."""
+    def spread(x):
+        x = x.astype(np.uint64) & np.uint64(0x7FFFFFFF)
+        for shift, mask in ((16, 0x0000FFFF0000FFFF), (8, 0x00FF00FF00FF00FF),
+                            (4, 0x0F0F0F0F0F0F0F0F), (2, 0x3333333333333333),
+                            (1, 0x5555555555555555)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        return x
+    return (spread(i) | (spread(j) << np.uint64(1))).astype(np.int64)
+
+
+def _edge_probe_hidden(cells, kids, lvl, ci, cj, sigf, Tf, top, probes):
+    """The leaves holding an edge probe (:func:`edge_probes`) whose structure none of their
+    value rays has, and per ray sum the largest (over such probes) smallest difference to
+    a value ray: ``(hidden (m,) bool, dT (m, 3))`` for the leaves ``cells`` (m,) with
+    children ``kids`` (m, 4) at levels ``lvl`` (m,).
+
+    ``probes`` is ``(key, sig, T)``: each probe's Z-order key on the finest grid (level
+    ``top``), its signature and ray sums.  A leaf covers the keys from its corner's key
+    on 4**(top - level) (the quadtree's cells are aligned to their level's grid), so one
+    sorted search finds every probe's leaf.
+    """
+    m = cells.shape[0]
+    hidden = np.zeros(m, bool)
+    dT = np.zeros((m, 3))
+    pkey, psig, pT = probes
+    if m == 0 or pkey.shape[0] == 0:
+        return hidden, dT
+    sh = (top - lvl).astype(np.int64)
+    start = _morton(ci[cells] << sh, cj[cells] << sh)
+    order = np.argsort(start, kind="stable")
+    at = np.searchsorted(start[order], pkey, side="right") - 1
+    leaf = order[np.maximum(at, 0)]
+    vals = sigf[kids[leaf]].reshape(leaf.shape[0], -1)
+    seen = (vals == psig[:, None]).any(axis=1) | (at < 0)
+    un = np.flatnonzero(~seen)
+    if un.size:
+        lk = leaf[un]
+        vT = np.ascontiguousarray(Tf[kids[lk]].reshape(un.size, -1, 3))
+        d = _probe_differences(np.ascontiguousarray(pT[un][:, None, :]), vT,
+                               np.zeros((un.size, 1), bool))
+        hidden[lk] = True
+        np.maximum.at(dT, lk, d)
+    return hidden, dT
+
+
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
-                      kmul, frame, span, nx, ny, share, probe):
+                      kmul, frame, span, nx, ny, share, probe, edge=None):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
@@ -1615,6 +1819,9 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
         sees the structure (:func:`_hidden_share`).
     probe : ((m,) bool, (m, 3) float)
         :func:`_probe_hidden` of these leaves (kept from when each leaf was made).
+    edge : ((m,) bool, (m, 3) float), optional
+        :func:`_edge_probe_hidden` of these leaves: an edge probe inside the leaf, charged
+        the widest gap's share like a boundary ray (it can lie anywhere in the leaf).
 
     Returns
     -------
@@ -1681,6 +1888,11 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
             dT[leaf] = worst
             hidden[leaf] = True
             frac[leaf] = share[1]
+    if edge is not None and edge[0].any():
+        eh = edge[0]
+        dT[eh] = np.maximum(dT[eh], edge[1][eh])
+        frac[eh] = np.maximum(frac[eh], share[1])
+        hidden = hidden | eh
     if hidden.any():
         area = ha * hb * frac
         charge[hidden] = _bound_rows(amax[hidden], bmax[hidden], dT[hidden]) * area[hidden, None]
@@ -2292,7 +2504,8 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     fit, gaps = _face_fit_bounds(ps, fit_of, frame)
     fixed = {"fit": fit, "gaps": gaps}
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
-                       progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"])
+                       progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
+                       probes=edge_probes(src, ps, frame, tolerance))
     return frame, cast, fixed, q
 
 

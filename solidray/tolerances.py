@@ -329,6 +329,26 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 #: and the total 4.8e-8.
 MASSPROPS_UNMODELLED_LEVELS = 8
 
+#: Edge probes (massprops.edge_probes): plane points this fraction of the diagonal beside
+#: each edge's projection, on both sides, cast once, so that a feature between the
+#: quadtree's rays (a hole, a sealed void, a slot along the rays) is seen: right beside
+#: one of its edges lies inside it.  Features narrower than this in projection can still
+#: hide.  (Session 13, a helper's hunt: through holes of radius 0.1-0.5 mm along the rays
+#: in a 100 mm cube, sealed voids, 60 random pores, 100 holes of 0.05 mm: all reported
+#: converged, estimates 1.05x to 2700x below the actual error.)
+MASSPROPS_PROBE_OFFSET_REL = 2.0 ** -16
+
+#: Edge probes along a loop's projection per value-ray spacing of the base grid (so
+#: that a feature along a long edge, a thin void beside it, is probed in every leaf it
+#: crosses down to a few levels below the base), at least PER_LOOP per loop (each a
+#: segment's middle, both sides), at most MAX in all.
+MASSPROPS_PROBES_PER_SPACING = 4
+#: ...at tolerances up to this one; fewer, as the square root of a coarser tolerance,
+#: above it (a coarse tolerance can only be failed by a larger feature).
+MASSPROPS_PROBES_DENSE_TOLERANCE = 1e-4
+MASSPROPS_PROBES_PER_LOOP = 4
+MASSPROPS_PROBES_MAX = 200_000
+
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  It is a ray
 #: count, not a time, so that the result does not depend on the machine.  At the default

@@ -661,6 +661,48 @@ def test_coarse_tolerance_casts_only_what_it_needs(name):
     assert rel["volume"] <= 1e-1 and rel["center_of_mass"] <= 1e-1
 
 
+def _cube_with_feature_along_the_rays(tmp_path, kind):
+    """A 100 mm cube with a feature along massprops.DIRECTION (a helper's hunt, session 13)
+    and its exact volume: a through hole of radius 0.5 (its ends in the z faces), a sealed
+    cylinder void of radius 1 and length 60, or a 60 x 40 x 0.05 slab void whose plane
+    holds the direction."""
+    import cadquery as cq
+    from solidray.massprops import DIRECTION as D
+    box = cq.Workplane().box(100, 100, 100)
+    if kind == "hole":
+        r, off = 0.5, np.array([3.3, -7.7, 0.0])
+        cyl = cq.Solid.makeCylinder(r, 400, cq.Vector(*(off - 200 * D)), cq.Vector(*D))
+        # (the oblique cylinder between the planes z = +-50: area pi r^2 / D_z, height 100)
+        V = 1e6 - math.pi * r * r * 100 / D[2]
+    elif kind == "void":
+        r, c = 1.0, np.array([5.0, 4.0, -3.0])
+        cyl = cq.Solid.makeCylinder(r, 60, cq.Vector(*(c - 30 * D)), cq.Vector(*D))
+        V = 1e6 - math.pi * r * r * 60
+    else:
+        n = np.cross(D, [0.0, 0.0, 1.0])
+        n /= np.linalg.norm(n)
+        plane = cq.Plane(origin=(2, 3, 1), xDir=tuple(D), normal=tuple(n))
+        cyl = cq.Workplane(plane).box(60, 40, 0.05).val()
+        V = 1e6 - 60 * 40 * 0.05
+    path = tmp_path / f"{kind}.step"
+    cq.exporters.export(box.cut(cq.Workplane().add(cyl)).val(), str(path))
+    return path, V
+
+
+@pytest.mark.parametrize("kind", ["hole", "void", "sheet"])
+def test_feature_between_the_rays_is_seen(tmp_path, kind):
+    """Regression (session 13): a feature that no ray of the quadtree crosses left no trace
+    in its rules, estimates or structure tests: a 0.5 mm hole, a sealed 1 mm void and a
+    0.05 mm slab void, each along the rays in a 100 mm cube, came out as the plain cube,
+    "converged", estimates 49x, 109x and 69x below the error at 1e-4 (2700x for the void
+    at 1e-6).  Probes cast beside every edge's projection (massprops.edge_probes) now see
+    them: the estimate bounds the error."""
+    path, V = _cube_with_feature_along_the_rays(tmp_path, kind)
+    mp = mass_properties(path, 1e-4)
+    assert abs(mp.total.volume - V) <= mp.total.error_estimate["volume"], (
+        kind, mp.total.volume - V, mp.total.error_estimate["volume"])
+
+
 # Default tolerance 1e-6, default ray budget (1M rays per solid).  Measured with
 # `python bench/massprops.py` (2-core machine, session 10, e028766): 0.6-4.8 s per model
 # (loft 11.2 s); 11 of the 16 converge, the actual errors meet the targets on all 16 (vase and
