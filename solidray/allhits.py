@@ -121,6 +121,9 @@ def check_patches(patches) -> np.ndarray:
     """Validate control points and return them as contiguous (P, 4, 4, 3) float64."""
     if isinstance(patches, PatchSet):
         return patches.control_points
+    dt = getattr(patches, "dtype", None)
+    if dt is not None and dt.kind in "bc":   # (numpy would drop the imaginary part)
+        raise ValueError(f"patches must be a (P, 4, 4, 3) real array, got dtype {dt}")
     try:
         cp = np.asarray(patches, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -201,6 +204,9 @@ def check_rays(origins, directions):
     ValueError
         Wrong shapes, NaN or inf, a zero direction, or a direction whose length overflows.
     """
+    for name, x in (("origins", origins), ("directions", directions)):
+        if hasattr(x, "dtype") and x.dtype.kind in "bc":
+            raise ValueError(f"{name} must be an (R, 3) real array, got dtype {x.dtype}")
     try:
         o = np.asarray(origins, dtype=np.float64)
         d = np.asarray(directions, dtype=np.float64)
@@ -696,7 +702,7 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
                 min(stage_length, depth), stages, accuracy, nearest, ws, res_i, res_f)
             counts[x, 0] += nodes
             counts[x, 1] += subs
-            if nres <= r_cap:
+            if nres <= r_cap or depth == 1:
                 break
             depth = max(1, depth - 4)
             counts[x, 3] += 1
@@ -899,9 +905,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     check_range(patches if isinstance(patches, PatchSet) else cp, o)
     if not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-    tree = build_bvh(cp) if bvh is None else bvh
-    if tree.order.shape[0] != cp.shape[0]:
-        raise ValueError("bvh was built for a different patch set")
+    tree = build_bvh(cp) if bvh is None else _checked_bvh(bvh, cp)
     nr = o.shape[0]
     arrays = tree.cull_arrays()
     acc = 0.0 if cfg.accuracy is None else cfg.accuracy
@@ -920,6 +924,27 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
     with ThreadPoolExecutor(nt) as pool:
         parts = list(pool.map(run, bounds))
         return _gather(parts, bounds, nr, nt, pool.map)
+
+
+def _checked_bvh(bvh, cp) -> "Bvh":
+    """``bvh`` if it was built for the control points ``cp`` (their boxes, bit for bit),
+    else a ValueError: a BVH of other patches, even as many, culls the wrong pairs.  The
+    comparison is remembered for the array ``cp`` is (a caster calls with the same one
+    block after block), so it costs one pass over the boxes per patch set."""
+    if not isinstance(bvh, Bvh):
+        raise ValueError(f"bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
+    if bvh.order.shape[0] != cp.shape[0]:
+        raise ValueError("bvh was built for a different patch set")
+    key = (id(cp), cp.__array_interface__["data"][0], cp.shape)
+    if getattr(bvh, "_checked", None) == key:
+        return bvh
+    per_patch = cp.reshape(-1, 16, 3)
+    same = cp.shape[0] == 0 or (np.array_equal(per_patch.min(axis=1), bvh.boxes[:, 0])
+                                and np.array_equal(per_patch.max(axis=1), bvh.boxes[:, 1]))
+    if not same:
+        raise ValueError("bvh was built for a different patch set")
+    object.__setattr__(bvh, "_checked", key)
+    return bvh
 
 
 def _shared_direction(d) -> bool:

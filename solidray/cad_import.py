@@ -1271,6 +1271,9 @@ def check_step_file(path: str) -> None:
         raise CadImportError(f"{path}: file not found")
     if os.path.isdir(path):
         raise CadImportError(f"{path}: is a directory, not a STEP file")
+    if not os.path.isfile(path):
+        # (a FIFO, a device, a socket: reading one can block or never end)
+        raise CadImportError(f"{path}: not a regular file, not a STEP file")
     try:
         size = os.path.getsize(path)
         with open(path, "rb") as fh:

@@ -201,6 +201,13 @@ def run(args) -> int:
 
     from .cad_import import load_step
     from .massprops import _select
+    # The output folder first: a run takes minutes before it writes anything
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {args.out}: cannot make the folder ({exc.strerror})") from None
+    if not os.access(args.out, os.W_OK):
+        raise ValueError(f"--out {args.out}: the folder is not writable")
     model = load_step(args.file)
     idx = 0
     if args.solid is not None:

@@ -2285,6 +2285,8 @@ def _select(names, wanted, paths):
 
 
 def _check_positive(name, x):
+    if isinstance(x, bool):
+        raise ValueError(f"{name} must be a number, got {x!r}")
     try:
         x = float(x)
     except (TypeError, ValueError):
@@ -2292,6 +2294,32 @@ def _check_positive(name, x):
     if not (math.isfinite(x) and x > 0.0):
         raise ValueError(f"{name} must be positive and finite, got {x!r}")
     return x
+
+
+def _check_tolerance(x) -> float:
+    """A relative tolerance within [MASSPROPS_TOLERANCE_MIN, 1)."""
+    x = _check_positive("tolerance", x)
+    lo = tolerances.MASSPROPS_TOLERANCE_MIN
+    if not lo <= x < 1.0:
+        raise ValueError(f"tolerance must be relative, from {lo:g} (what float64 sums of a "
+                         f"million rays can certify) to below 1, got {x!r}")
+    return x
+
+
+def _check_density(x) -> float:
+    """A density in float64's normal range (a subnormal one loses its digits)."""
+    x = _check_positive("density", x)
+    if x < np.finfo(float).tiny:
+        raise ValueError(f"density {x!r} is below float64's normal range")
+    return x
+
+
+def _check_max_rays(x):
+    if x is None:
+        return None
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+        raise ValueError(f"max_rays must be a positive integer, got {x!r}")
+    return int(x)
 
 
 # ---------------------------------------------------------------------------------------
@@ -2337,8 +2365,11 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     -------
     MassProperties
     """
-    tolerance = _check_positive("tolerance", tolerance)
-    density = _check_positive("density", density)
+    tolerance = _check_tolerance(tolerance)
+    density = _check_density(density)
+    max_rays = _check_max_rays(max_rays)
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be callable, got {type(progress).__name__}")
     t_start = time.perf_counter()
     parts, unit, file, warnings, import_s, fit_rel, file_unit = _prepare(source, solid,
                                                                          tolerance)
@@ -2416,6 +2447,11 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     total = _total(results, all_m, density, refine)
     seconds = time.perf_counter() - t_start
     total.seconds = seconds
+    # (a density whose mass or inertia passes float64's range: no number to give)
+    vals = [total.mass, *np.ravel(total.inertia), *np.ravel(total.center_of_mass)]
+    if not all(math.isfinite(float(v)) for v in vals):
+        raise ValueError(f"density {density:g} times the solid's moments passes float64's "
+                         f"range (mass {total.mass:.3g})")
     if progress is not None:
         progress(1.0, "done")
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
@@ -2695,8 +2731,8 @@ def _ref_dict(r):
 def run(args) -> int:
     import json
     from .cad_import import load_step
-    tol = _check_positive("tolerance", args.tolerance)
-    rho = _check_positive("density", args.density)
+    tol = _check_tolerance(args.tolerance)
+    rho = _check_density(args.density)
     t0 = time.perf_counter()
     model = load_step(args.file, relative_tolerance=tolerances.fit_tolerance_rel(tol))
     t_import = time.perf_counter() - t0
@@ -2705,9 +2741,12 @@ def run(args) -> int:
         max_rays = getattr(args, "max_rays", None)
         if max_rays is not None and max_rays < 1:
             raise ValueError(f"--max-rays must be a positive integer, got {max_rays}")
-        mp = mass_properties(model, tol, rho, volume_only=args.volume_only, solid=args.solid,
-                             threads=getattr(args, "threads", None), max_rays=max_rays,
-                             progress=bar)
+        # (numpy's overflow warnings are not this program's output: an overflow is
+        # refused in one line)
+        with np.errstate(over="ignore", invalid="ignore"):
+            mp = mass_properties(model, tol, rho, volume_only=args.volume_only,
+                                 solid=args.solid, threads=getattr(args, "threads", None),
+                                 max_rays=max_rays, progress=bar)
     finally:
         bar.close()
     mp.import_seconds = t_import

@@ -349,6 +349,11 @@ MASSPROPS_PROBES_DENSE_TOLERANCE = 1e-4
 MASSPROPS_PROBES_PER_LOOP = 4
 MASSPROPS_PROBES_MAX = 200_000
 
+#: The finest relative tolerance taken: the moments are float64 sums over up to a million
+#: rays, whose rounding alone is ~1e-16 x sqrt(rays) x the largest term; below this no
+#: estimate can be certified (a tolerance of 5e-324 ran and said "converged").
+MASSPROPS_TOLERANCE_MIN = 1e-14
+
 #: Ray budget per solid; past it refinement stops and the result says it did not converge
 #: (its error estimate is then larger than the tolerance, and reported).  It is a ray
 #: count, not a time, so that the result does not depend on the machine.  At the default

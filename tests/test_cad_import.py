@@ -456,6 +456,15 @@ def test_missing_file_and_directory(tmp_path):
         load_step(tmp_path)
 
 
+def test_not_a_regular_file_is_refused(tmp_path):
+    # (a helper's hunt, session 13: /dev/zero read without end, a FIFO blocked on open)
+    fifo = tmp_path / "fifo.step"
+    os.mkfifo(fifo)
+    for p in (fifo, "/dev/zero"):
+        with pytest.raises(CadImportError, match="not a regular file"):
+            load_step(p)
+
+
 def test_garbage_between_header_and_trailer(tmp_path):
     p = tmp_path / "garbage.step"
     p.write_text("ISO-10303-21;\nHEADER;\nthis is ( not ; STEP\nENDSEC;\nEND-ISO-10303-21;\n")

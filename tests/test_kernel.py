@@ -377,6 +377,40 @@ def test_bad_input_raises_valueerror():
         KernelConfig(accuracy=-1.0)
     with pytest.raises(ValueError, match="accuracy"):
         KernelConfig(accuracy=float("nan"))
+    # (a helper's hunt, session 13) fewer than a depth-1 search's 4 results: the host's
+    # shallower re-search never ended; complex and bool arrays were taken as numbers
+    with pytest.raises(ValueError, match="max_results"):
+        KernelConfig(max_results=3)
+    with pytest.raises(ValueError, match="real"):
+        all_hits(P + 0j, o, d)
+    with pytest.raises(ValueError, match="real"):
+        all_hits(P > 0.5, o, d)
+    with pytest.raises(ValueError, match="real"):
+        all_hits(P, np.array(o) > 0, d)
+
+
+def test_flat_patch_at_the_result_limit_terminates():
+    # A ray lying in a flat patch meets ~2**D subpatches; with the fewest results allowed
+    # the pair is searched shallower, 4 levels at a time, down to a depth whose results
+    # fit (at depth 1 at most 4 do), and returns
+    P = np.zeros((1, 4, 4, 3))
+    u = np.linspace(0.0, 1.0, 4)
+    P[0, :, :, 0] = u[:, None]
+    P[0, :, :, 1] = u[None, :]
+    h = all_hits(P, [[-1.0, 0.3, 0.0]], [[1.0, 0.0, 0.0]], KernelConfig(max_results=4))
+    assert 1 <= len(h) <= 4 and h.reduced[0] >= 1
+
+
+def test_bvh_of_other_patches_is_refused():
+    from solidray.allhits import build_bvh
+    P = np.concatenate([bulged_patch()[None], bulged_patch()[None] + 5.0])
+    o, d = [[0.5, 0.5, 1.0]], [[0, 0, -1.0]]
+    # (as many patches, other boxes: it culled the wrong pairs, 7634 rows for 10340)
+    with pytest.raises(ValueError, match="different patch set"):
+        all_hits(P, o, d, bvh=build_bvh(P[::-1]))
+    with pytest.raises(ValueError, match="Bvh"):
+        all_hits(P, o, d, bvh="x")
+    assert len(all_hits(P, o, d, bvh=build_bvh(P))) == len(all_hits(P, o, d))
 
 
 def test_deterministic_across_threads_and_chunks():

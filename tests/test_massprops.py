@@ -853,6 +853,29 @@ def test_cli_unknown_solid(commands, capsys):
     assert len(err.splitlines()) == 1 and "nope" in err
 
 
+@pytest.mark.parametrize("argv, words", [
+    (["--tolerance", "5e-324"], "tolerance must be relative"),   # ran, said "converged"
+    (["--tolerance", "10"], "tolerance must be relative"),
+    (["--density", "1e308"], "passes float64's range"),           # printed Infinity
+    (["--density", "5e-324"], "below float64's normal range")])   # 1 significant digit
+def test_cli_tolerance_and_density_out_of_range(commands, argv, words, capsys):
+    # (a helper's hunt, session 13: each ran with exit 0)
+    rc = commands(["massprops", str(MODELS / "cone.step")] + argv + ["--json"])
+    cap = capsys.readouterr()
+    assert rc == 2 and cap.out == ""
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+
+
+def test_api_options_are_checked(cube_run):
+    P, _ = cube_run
+    for kw, words in [(dict(max_rays=0), "max_rays"), (dict(max_rays=1.5), "max_rays"),
+                      (dict(max_rays=True), "max_rays"), (dict(tolerance=True), "tolerance"),
+                      (dict(progress=5), "progress"), (dict(tolerance=1.0), "tolerance")]:
+        with pytest.raises(ValueError, match=words):
+            mass_properties(P, **kw)
+
+
 BAD = sorted(p.name for p in (MODELS / "bad").glob("*.step"))
 # cad_import turns these into a solid (with a note or a warning): massprops must succeed
 READABLE = {"closed_shell.step", "solid_and_free_face.step"}

@@ -58,7 +58,7 @@ class KernelConfig:
         floating point, and the rectangles fit a slanted patch far more tightly (fewer
         results per crossing: ``bench/grouping.py``'s results per ray).
     max_results : int
-        Most results kept for one ray/patch pair (1 to 2**20).  A ray along a curve of the
+        Most results kept for one ray/patch pair (4 to 2**20).  A ray along a curve of the
         surface (lying in a planar face, through a sphere pole) meets about 2**D result
         subpatches; past this many, the host searches the pair again 4 levels shallower,
         which still finds every intersection, at coarser resolution, and counts it.
@@ -97,8 +97,10 @@ class KernelConfig:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
-        if not isinstance(self.max_results, int) or isinstance(self.max_results, bool) or not 1 <= self.max_results <= 2 ** 20:
-            raise ValueError(f"max_results must be an integer from 1 to 2**20, got {self.max_results!r}")
+        # (at least 4: a depth-1 search can return 4, and the host's shallower searches
+        # stop there; with fewer a pair with more results was searched again forever)
+        if not isinstance(self.max_results, int) or isinstance(self.max_results, bool) or not 4 <= self.max_results <= 2 ** 20:
+            raise ValueError(f"max_results must be an integer from 4 to 2**20, got {self.max_results!r}")
         if not isinstance(self.stages, int) or isinstance(self.stages, bool) or not 1 <= self.stages <= depth:
             raise ValueError(f"stages must be an integer from 1 to max_depth={depth}, got {self.stages!r}")
         object.__setattr__(self, "datapath", datapath_bits(self.bits, depth))
