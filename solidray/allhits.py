@@ -212,10 +212,11 @@ def check_rays(origins, directions):
         d = np.asarray(directions, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"origins and directions must be (R, 3) float arrays: {exc}") from None
+    # (one ray as a (3,) vector; no rays as an empty list)
     if o.ndim == 1:
-        o = o[None]
+        o = o.reshape(0, 3) if o.size == 0 else o[None]
     if d.ndim == 1:
-        d = d[None]
+        d = d.reshape(0, 3) if d.size == 0 else d[None]
     if o.ndim != 2 or o.shape[1] != 3:
         raise ValueError(f"origins must have shape (R, 3), got {o.shape}")
     if d.shape != o.shape:

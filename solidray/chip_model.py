@@ -101,7 +101,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .allhits import all_hits, check_patches
+from .allhits import all_hits, check_patches, check_range
 from .kernel import KernelConfig
 from .paper_scene import EYE, IMAGE_SIZE, ridge_patch, view_rays
 
@@ -338,6 +338,10 @@ def workload(size: int = IMAGE_SIZE, patches=None, eye=None):
     cp = ridge[None] if patches is None else check_patches(patches)
     if cp.shape[0] == 0:
         raise ValueError("the patch set is empty")
+    # (the chip's host arithmetic has a float64 range: refuse what it cannot frame)
+    check_range(cp, cp.reshape(-1, 3)[:1])
+    if not np.ptp(cp.reshape(-1, 3), axis=0).any():
+        raise ValueError("every control point is the same point: nothing to look at")
     if eye is None:
         eye = np.asarray(EYE)
         if patches is not None:
@@ -467,6 +471,9 @@ def run(args) -> int:
     fields.update({k: v for k, v in given.items() if v is not None})
     if args.bits is not None and args.depth is None:
         fields["max_depth"] = args.bits - 3          # the kernel's default D = L - 3
+    if args.stages is None and fields["stages"] > fields["max_depth"]:
+        # (the example's stages do not fit a depth the user chose: as many as fit)
+        fields["stages"] = max(1, fields["max_depth"])
     params = ChipParameters(**fields)
     if not 1 <= args.size <= MAX_SIZE:
         raise ValueError(f"size must be an integer from 1 to {MAX_SIZE}, got {args.size}")

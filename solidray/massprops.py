@@ -2231,6 +2231,10 @@ def _prepare(source, solid, tolerance):
         warnings += list(getattr(model, "warnings", []))
         names = [s.name for s in model.solids]
         idx = _select(names, solid, [getattr(s, "path", s.name) for s in model.solids])
+        if isinstance(solid, str) and len(idx) > 1:
+            warnings.append(f"solid {solid!r} names {len(idx)} solids; all of them are "
+                            f"computed (give an assembly path to take one: "
+                            f"{', '.join(repr(getattr(model.solids[i], 'path', '')) for i in idx)})")
         out = []
         for i in idx:
             sm = model.solid_model(i)
@@ -2274,6 +2278,8 @@ def _coarse_fit_note(fit_rel) -> str:
 def _select(names, wanted, paths):
     if wanted is None:
         return list(range(len(names)))
+    if isinstance(wanted, (bool, np.bool_)):
+        raise ValueError(f"solid must be a name, an assembly path or an index, got {wanted!r}")
     if isinstance(wanted, (int, np.integer)):
         if not 0 <= wanted < len(names):
             raise ValueError(f"no solid {wanted}: the model has {len(names)}")

@@ -86,8 +86,15 @@ def camera(patch=None, eye=EYE):
     s = np.linspace(0.0, 1.0, FIT_SAMPLES)
     pts = grid_points(P, s, s).reshape(-1, 3)
     fwd = pts.mean(axis=0) - e
-    fwd /= np.linalg.norm(fwd)
+    dist = np.linalg.norm(fwd)
+    if not (np.isfinite(dist) and dist > 0.0):
+        raise ValueError("the eye must be away from the patches' centre (and the patches' "
+                         "coordinates finite)")
+    fwd /= dist
+    # (z up, unless the camera looks along z: then y up)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.cross(fwd, [0.0, 1.0, 0.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
     rel = pts - e

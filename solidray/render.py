@@ -35,12 +35,14 @@ MAX_SIZE = 4000
 
 
 def check_levels(levels, bits: int = RENDER_BITS) -> list[int]:
-    """Validate maximum subdivision levels: integers from 1 to 2 L (the kernel's range)."""
+    """Validate maximum subdivision levels: integers from 1 to 2 L (the kernel's range),
+    each once (a repeated level would draw and write the same image again)."""
     out = []
     for lv in levels:
         if not isinstance(lv, (int, np.integer)) or isinstance(lv, bool) or not 1 <= lv <= 2 * bits:
             raise ValueError(f"levels must be integers from 1 to {2 * bits}, got {lv!r}")
-        out.append(int(lv))
+        if int(lv) not in out:
+            out.append(int(lv))
     if not out:
         raise ValueError("give at least one level")
     return out

@@ -107,8 +107,21 @@ def _unit(v):
 
 
 def subpatch_boxes(control_points, u0, u1, v0, v1):
-    """Bounding boxes of the subpatches' control points: ((n, 3) lo, (n, 3) hi)."""
-    sub = subpatch(control_points, u0, u1, v0, v1)
+    """Bounding boxes of the subpatches' control points: ((n, 3) lo, (n, 3) hi).
+
+    ``u0, u1, v0, v1`` ((n,) float, one per patch of ``control_points``) must be finite
+    with ``u0 <= u1``, ``v0 <= v1``; else a :class:`VizError`."""
+    cp = np.asarray(control_points, dtype=np.float64)
+    n = 1 if cp.ndim == 3 else cp.shape[0]
+    uv = [np.asarray(x, dtype=np.float64).reshape(-1) for x in (u0, u1, v0, v1)]
+    if any(x.shape != (n,) for x in uv):
+        raise VizError(f"u0, u1, v0, v1 must hold one value per patch ({n}), got "
+                       f"{[x.shape[0] for x in uv]}")
+    if not all(np.isfinite(x).all() for x in uv) or not np.isfinite(cp).all():
+        raise VizError("subpatch bounds and control points must be finite")
+    if np.any(uv[0] > uv[1]) or np.any(uv[2] > uv[3]):
+        raise VizError("subpatch bounds must have u0 <= u1 and v0 <= v1")
+    sub = subpatch(cp, *uv)
     return sub.min(axis=(1, 2)), sub.max(axis=(1, 2))
 
 
@@ -328,7 +341,10 @@ def _bounds(cp):
 def _frame(direction):
     """Ray direction d, camera direction c (towards the viewer), and the ray offsets'
     axes: w across the rays on the screen, n towards the viewer (both perpendicular to d)."""
-    d = _unit(direction)
+    v = np.asarray(direction, dtype=np.float64)
+    if v.shape != (3,) or not np.isfinite(v).all() or not np.any(v != 0.0):
+        raise VizError(f"direction must be a finite, non-zero 3-vector, got {direction!r}")
+    d = v / np.linalg.norm(v)
     up = np.array([0.0, 0.0, 1.0])
     side = np.cross(d, up)
     if np.linalg.norm(side) < 1e-6:

@@ -180,6 +180,28 @@ def test_cli_bad_options_exit_2_with_one_line(argv, capsys):
     assert len(err) == 1 and "error" in err[0]
 
 
+def test_cli_camera_along_z_and_odd_patch_sets(tmp_path, capsys):
+    # (a helper's hunt, session 13) an eye straight above a flat patch gave NaN rays; a
+    # patch set scaled past the chip's range blamed the eye, an all-zero one printed
+    # numpy warnings; a depth below the example's stages blamed --stages, not given
+    u = np.linspace(0.0, 1.0, 4)
+    flat = np.zeros((1, 4, 4, 3))
+    flat[0, :, :, 0] = u[:, None]
+    flat[0, :, :, 1] = u[None, :]
+    f = tmp_path / "flat.npy"
+    np.save(f, flat)
+    assert main(["chip-estimate", "--patches", str(f), "--eye", "0.5", "0.5", "10",
+                 "--size", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["measurement"]["intersections"] > 0
+    for arr, words in ((flat * 1e300, "control point coordinate"), (flat * 0.0, "same point")):
+        np.save(f, arr)
+        assert main(["chip-estimate", "--patches", str(f)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0]
+    assert main(["chip-estimate", "--bits", "30", "--depth", "1", "--size", "8"]) == 0
+    capsys.readouterr()
+
+
 def test_cli_bad_patch_file(tmp_path, capsys):
     f = tmp_path / "bad.npy"
     np.save(f, np.zeros((2, 3, 3)))

@@ -140,6 +140,19 @@ def test_subpatch_is_the_patch_restricted():
     assert np.all(lo >= cp.min(axis=(1, 2)) - 1e-12) and np.all(hi <= cp.max(axis=(1, 2)) + 1e-12)
 
 
+def test_bad_geometry_input_is_refused():
+    # (a helper's hunt, session 13: NaN boxes, u0 > u1 and broadcast lengths were taken,
+    # a zero or NaN ray direction gave NaN rays)
+    cp = np.random.default_rng(1).normal(size=(2, 4, 4, 3))
+    for args in ([[np.nan, 0], [0.2, 1], [0, 0], [1, 1]], [[0.6, 0], [0.2, 1], [0, 0], [1, 1]],
+                 [[0], [0.2], [0], [1]]):
+        with pytest.raises(viz.VizError):
+            viz.subpatch_boxes(cp, *args)
+    for d in ([0.0, 0.0, 0.0], [np.nan, 0.0, 1.0], [1.0, 0.0]):
+        with pytest.raises(viz.VizError, match="direction"):
+            viz.choose_rays(cp, 5, direction=d)
+
+
 def test_rays_cross_the_model_from_outside():
     from solidray.cad_import import load_step
     m = load_step(MODEL)

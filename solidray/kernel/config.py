@@ -82,6 +82,12 @@ class KernelConfig:
     stage_length: int = field(init=False)
 
     def __post_init__(self):
+        # (numpy integers are integers: taken as Python ints, so the config's bits and
+        # its hash do not depend on where a number came from)
+        for name in ("bits", "max_depth", "max_results", "stages"):
+            v = getattr(self, name)
+            if hasattr(v, "dtype") and getattr(v.dtype, "kind", "") in "iu" and v.ndim == 0:
+                object.__setattr__(self, name, int(v))
         if not isinstance(self.bits, (int,)) or isinstance(self.bits, bool) or not 8 <= self.bits <= 30:
             raise ValueError(f"bits must be an integer from 8 to 30, got {self.bits!r}")
         depth = self.bits - 3 if self.max_depth is None else self.max_depth
