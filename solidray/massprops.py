@@ -595,6 +595,43 @@ def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
 
 
 @njit(cache=True, nogil=True)
+def _step_cells(sig, t0):
+    """(m,) bool: cells whose rays (signatures ``sig`` (m, r), chords ``t0`` (m, r)) fall
+    in exactly two structure groups whose chords do not meet: every chord of one differs
+    from every chord of the other by more than either group's own spread, as across a
+    wall along the rays (a step), not a kink or a fold, where they meet at the line."""
+    m, r = sig.shape
+    out = np.zeros(m, np.bool_)
+    for k in range(m):
+        s0 = sig[k, 0]
+        s1 = s0
+        ok = s0 != -1
+        for i in range(r):
+            if sig[k, i] == -1:
+                ok = False
+            elif sig[k, i] != s0:
+                if s1 == s0:
+                    s1 = sig[k, i]
+                elif sig[k, i] != s1:
+                    ok = False
+        if not ok or s1 == s0:
+            continue
+        lo0 = lo1 = np.inf
+        hi0 = hi1 = -np.inf
+        for i in range(r):
+            x = t0[k, i]
+            if sig[k, i] == s0:
+                lo0 = min(lo0, x)
+                hi0 = max(hi0, x)
+            else:
+                lo1 = min(lo1, x)
+                hi1 = max(hi1, x)
+        gap = max(lo1 - hi0, lo0 - hi1)
+        out[k] = gap > max(hi0 - lo0, hi1 - lo1)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _fit_planes(x, y, T, k, sel, det_min):
     """Plane fits (:func:`_fit_linear`) of cell k's three ray sums ``T[k, :, q]`` over the
     rays ``sel``: coefficients (3, 3) and whether all three are well posed."""
@@ -1418,6 +1455,16 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             err[sel] += un
             unc_f[sel] = un
             bare[sel[model_kind[sel] == 0]] = True
+        # A step (two groups whose chords do not meet: a wall along the rays) converges at
+        # first order, the children's error half the parent's: charged at its own factor
+        nb = np.flatnonzero(bare)
+        if nb.size:
+            fc, kc = frontier[nb], kids[nb]
+            sg = np.concatenate([sigf_l.rows[fc], sigf_l.rows[kc].reshape(nb.size, -1)], axis=1)
+            t0 = np.concatenate([Tf_l.rows[fc][:, :, 0],
+                                 Tf_l.rows[kc][:, :, :, 0].reshape(nb.size, -1)], axis=1)
+            step = _step_cells(sg.astype(np.int64), np.ascontiguousarray(t0))
+            err[nb[step]] *= tolerances.MASSPROPS_STEP_ERROR_FACTOR / child_factor
         # inconsistent rays in the children (the values used) are charged to the cell
         err = err + Ball[kids, 3].sum(axis=1)
         # (either only while its whole content, area x the box's chord, could still exceed

@@ -256,6 +256,14 @@ MASSPROPS_QUADRATURE_FLOOR = 0.25
 #: the actual errors with this factor.
 MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
+#: ...and for a cell that holds a step (two structure groups whose chords do not meet: a
+#: wall along the rays, which the generic DIRECTION avoids for typical parts but a wall
+#: built along it has): the chord jumps, the error is the band between the groups, and
+#: of it two of the four children hold half each, r = 1/2, r / (1 - r) = 1.  (Session
+#: 13: a sealed void along the rays straddled by them came out 1.07x its estimate with
+#: 0.55.)
+MASSPROPS_STEP_ERROR_FACTOR = 1.0
+
 #: Each round splits the leaves with the largest estimates until the others' sum is at
 #: most this share of what the budget allows (a work setting: the stopping test does not
 #: depend on it).  The split leaves' children then have to fit in the rest, so a share

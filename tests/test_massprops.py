@@ -674,8 +674,8 @@ def _cube_with_feature_along_the_rays(tmp_path, kind):
         cyl = cq.Solid.makeCylinder(r, 400, cq.Vector(*(off - 200 * D)), cq.Vector(*D))
         # (the oblique cylinder between the planes z = +-50: area pi r^2 / D_z, height 100)
         V = 1e6 - math.pi * r * r * 100 / D[2]
-    elif kind == "void":
-        r, c = 1.0, np.array([5.0, 4.0, -3.0])
+    elif kind in ("void", "centred void"):
+        r, c = 1.0, np.array([5.0, 4.0, -3.0] if kind == "void" else [0.0, 0.0, 0.0])
         cyl = cq.Solid.makeCylinder(r, 60, cq.Vector(*(c - 30 * D)), cq.Vector(*D))
         V = 1e6 - math.pi * r * r * 60
     else:
@@ -689,14 +689,17 @@ def _cube_with_feature_along_the_rays(tmp_path, kind):
     return path, V
 
 
-@pytest.mark.parametrize("kind", ["hole", "void", "sheet"])
+@pytest.mark.parametrize("kind", ["hole", "void", "sheet", "centred void"])
 def test_feature_between_the_rays_is_seen(tmp_path, kind):
     """Regression (session 13): a feature that no ray of the quadtree crosses left no trace
     in its rules, estimates or structure tests: a 0.5 mm hole, a sealed 1 mm void and a
     0.05 mm slab void, each along the rays in a 100 mm cube, came out as the plain cube,
     "converged", estimates 49x, 109x and 69x below the error at 1e-4 (2700x for the void
     at 1e-6).  Probes cast beside every edge's projection (massprops.edge_probes) now see
-    them: the estimate bounds the error."""
+    them: the estimate bounds the error.  The void centred in the cube is straddled by the
+    rays, so its wall (along the rays) is a step in the chord where its cells' groups do
+    not meet: at the kink-and-fold factor its estimate was 0.94 of the error, at the
+    step's (tolerances.MASSPROPS_STEP_ERROR_FACTOR) 1.6x it."""
     path, V = _cube_with_feature_along_the_rays(tmp_path, kind)
     mp = mass_properties(path, 1e-4)
     assert abs(mp.total.volume - V) <= mp.total.error_estimate["volume"], (
