@@ -594,6 +594,24 @@ def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
                                      swap, c)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _two_groups(sig, k):
+    """``(s0, s1, two)``: the signatures of cell k's rays ``sig[k]`` and whether there are
+    exactly two of them and no inconsistent ray (-1)."""
+    s0 = sig[k, 0]
+    s1 = s0
+    two = s0 != -1
+    for i in range(sig.shape[1]):
+        if sig[k, i] == -1:
+            two = False
+        elif sig[k, i] != s0:
+            if s1 == s0:
+                s1 = sig[k, i]
+            elif sig[k, i] != s1:
+                two = False
+    return s0, s1, two and s1 != s0
+
+
 @njit(cache=True, nogil=True)
 def _step_cells(sig, t0):
     """(m,) bool: cells whose rays (signatures ``sig`` (m, r), chords ``t0`` (m, r)) fall
@@ -603,18 +621,8 @@ def _step_cells(sig, t0):
     m, r = sig.shape
     out = np.zeros(m, np.bool_)
     for k in range(m):
-        s0 = sig[k, 0]
-        s1 = s0
-        ok = s0 != -1
-        for i in range(r):
-            if sig[k, i] == -1:
-                ok = False
-            elif sig[k, i] != s0:
-                if s1 == s0:
-                    s1 = sig[k, i]
-                elif sig[k, i] != s1:
-                    ok = False
-        if not ok or s1 == s0:
+        s0, s1, two = _two_groups(sig, k)
+        if not two:
             continue
         lo0 = lo1 = np.inf
         hi0 = hi1 = -np.inf
@@ -699,19 +707,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     unc = np.zeros((m, 10))
     kind = np.zeros(m, np.int64)
     for k in range(m):
-        s0 = sig[k, 0]
-        s1 = s0
-        bad = False
-        three = False
-        for i in range(r):
-            if sig[k, i] == -1:
-                bad = True
-            elif sig[k, i] != s0:
-                if s1 == s0:
-                    s1 = sig[k, i]
-                elif sig[k, i] != s1:
-                    three = True
-        if bad or three or s1 == s0:
+        s0, s1, two = _two_groups(sig, k)
+        if not two:
             continue
         # groups: A the one with more crossings (or the first)
         ia = -1
