@@ -201,13 +201,6 @@ def run(args) -> int:
 
     from .cad_import import load_step
     from .massprops import _select
-    # The output folder first: a run takes minutes before it writes anything
-    try:
-        os.makedirs(args.out, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"--out {args.out}: cannot make the folder ({exc.strerror})") from None
-    if not os.access(args.out, os.W_OK):
-        raise ValueError(f"--out {args.out}: the folder is not writable")
     model = load_step(args.file)
     idx = 0
     if args.solid is not None:
@@ -217,8 +210,18 @@ def run(args) -> int:
         tols = tuple(float(x) for x in args.tolerances.split(","))
     except ValueError:
         raise ValueError(f"--tolerances must be comma-separated numbers, got {args.tolerances!r}") from None
-    if not all(math.isfinite(t) and t > 0 for t in tols):
-        raise ValueError("--tolerances must all be positive")
+    from . import tolerances as _tol
+    bad = [t for t in tols if not (math.isfinite(t) and _tol.MASSPROPS_TOLERANCE_MIN <= t < 1.0)]
+    if bad:
+        raise ValueError(f"--tolerances must be relative tolerances from "
+                         f"{_tol.MASSPROPS_TOLERANCE_MIN:g} to below 1, got {bad[0]!r}")
+    # The output folder before the work: a run takes minutes before it writes anything
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {args.out}: cannot make the folder ({exc.strerror})") from None
+    if not os.access(args.out, os.W_OK):
+        raise ValueError(f"--out {args.out}: the folder is not writable")
     tty = sys.stderr.isatty()
     ref = occt_reference(model, None, 1.0, [idx])[0][0]
     rows = convergence_rows(model, tols, max_seconds=args.max_seconds, solid=idx, reference=ref,

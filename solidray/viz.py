@@ -600,7 +600,8 @@ def _check_screenshot(path):
         raise VizError(f"{p}: the screenshot must be a .png file")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
-        raise VizError(f"{p}: directory {parent} does not exist")
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise VizError(f"{p}: {parent} {what}")
     if p.is_dir():
         raise VizError(f"{p}: is a directory")
     return p

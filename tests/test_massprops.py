@@ -975,3 +975,20 @@ def test_convergence_rows_and_outputs(tmp_path):
     write_outputs(rows, tmp_path / "s", "cylinder", {"volume": 0.0, "center_of_mass": 0.0,
                                                      "inertia": 3e-5})
     assert "OCCT's own spread" in (tmp_path / "s" / "convergence.md").read_text()
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--tolerances", "1e-2,nan"], "relative tolerances"),
+    (["--tolerances", "5e-324"], "relative tolerances"),
+    (["--out", "FILE"], "cannot make the folder")])
+def test_convergence_cli_checks_before_the_work(argv, words, tmp_path, capsys):
+    # (a helper's hunt, session 13: --out naming a file failed only after the whole run)
+    f = tmp_path / "afile"
+    f.write_text("x")
+    argv = [str(f) if a == "FILE" else a for a in argv]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "out")]
+    rc = cli.main(["convergence", str(MODELS / "cone.step")] + argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "out").exists()
