@@ -1695,15 +1695,19 @@ def edge_probes(source, patches: PatchSet, frame: RayFrame, tolerance: float):
         spacing = _probe_spacing(frame, tolerance)
         pts = []
         for idx, lp in loops:
-            # the loop's points in 3-D through the patch holding each (u, v)
+            # the loop's points in 3-D through the patch holding each (u, v): a face's
+            # patches are a tensor grid in its (u, v), so two sorted searches find it
             box = pm[idx]
+            ug = np.unique(np.concatenate([box[:, 0], box[:, 1]]))
+            vg = np.unique(np.concatenate([box[:, 2], box[:, 3]]))
+            cell = np.full((ug.size, vg.size), -1, np.int64)
+            cell[np.searchsorted(ug, box[:, 0]), np.searchsorted(vg, box[:, 2])] = np.arange(
+                idx.size)
             u, v = lp[:, 0], lp[:, 1]
-            inside = ((u[:, None] >= box[None, :, 0] - 1e-12 * (1.0 + abs(box[None, :, 0])))
-                      & (u[:, None] <= box[None, :, 1] + 1e-12 * (1.0 + abs(box[None, :, 1])))
-                      & (v[:, None] >= box[None, :, 2] - 1e-12 * (1.0 + abs(box[None, :, 2])))
-                      & (v[:, None] <= box[None, :, 3] + 1e-12 * (1.0 + abs(box[None, :, 3]))))
-            k = np.argmax(inside, axis=1)
-            if not inside[np.arange(u.size), k].all():
+            i = np.clip(np.searchsorted(ug, u, side="right") - 1, 0, max(ug.size - 2, 0))
+            j = np.clip(np.searchsorted(vg, v, side="right") - 1, 0, max(vg.size - 2, 0))
+            k = cell[i, j]
+            if (k < 0).any():
                 continue
             pk = box[k]
             s_ = np.clip((u - pk[:, 0]) / np.where(pk[:, 1] > pk[:, 0], pk[:, 1] - pk[:, 0], 1.0),

@@ -992,3 +992,32 @@ def test_convergence_cli_checks_before_the_work(argv, words, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and words in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_edge_probes_lie_beside_the_projected_loops():
+    """Every edge probe is within the offset's distance of a trim loop's projection (the loops
+    evaluated by OCCT, independently of the fitted patches the probes go through), and
+    every loop is probed.  (The probes' patch lookup is two sorted searches per loop: a
+    thick loft's 635k loop points against a face's 41k patches once asked for 24 GiB.)"""
+    from solidray.massprops import edge_probes, ray_frame
+    model = load_step(MODELS / "box_with_holes.step")
+    sm = model.solid_model(0)
+    fr = ray_frame(sm.patches.control_points)
+    a, b = edge_probes(sm, sm.patches, fr, 1e-6)
+    delta = tolerances.MASSPROPS_PROBE_OFFSET_REL * fr.diag
+    segs = []
+    for f in sm.faces:
+        for lp in f.loops:
+            P = model.surface_points(f.index, lp[:, 0], lp[:, 1])
+            q = (P - fr.center) @ fr.axes[:2].T
+            segs.append(np.stack([q[:-1], q[1:]], axis=1))
+    S = np.concatenate(segs)                       # (s, 2, 2)
+    p = np.stack([a, b], axis=1)[:, None, :]       # (m, 1, 2)
+    d = S[None, :, 1] - S[None, :, 0]
+    t = np.clip(((p - S[None, :, 0]) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-300), 0, 1)
+    dist = np.linalg.norm(p - (S[None, :, 0] + t[..., None] * d), axis=-1).min(axis=1)
+    slack = 10 * model.tolerance + 1e-9 * fr.diag
+    # (closer is possible: beside a corner, or another loop's edge)
+    assert np.all(dist <= delta + slack)
+    n_loops = sum(len(f.loops) for f in sm.faces)
+    assert a.size >= 2 * tolerances.MASSPROPS_PROBES_PER_LOOP * n_loops * 0.9
