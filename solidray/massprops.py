@@ -997,7 +997,12 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
             # Newton together; a smaller cast is cut into one block per thread.  Every
             # ray's result is its own, so neither the blocks nor the thread count change
             # a bit
-            size = block if n > block else -(-n // nt)
+            # (as many blocks of at most `block` rays as that takes, rounded up to a
+            # multiple of the threads, all of about one size: a last short block left
+            # one thread idle while the other cast a whole one)
+            nblk = -(-n // block)
+            nblk = -(-nblk // nt) * nt
+            size = -(-n // nblk)
             bounds = [(s, min(s + size, n)) for s in range(0, n, size)]
             # Each block writes its rows into the whole cast's arrays, on its thread
             # (concatenating the blocks' arrays afterwards was serial work)
