@@ -1742,22 +1742,27 @@ def edge_probes(source, patches: PatchSet, frame: RayFrame, tolerance: float):
             seg0.append(pt - 0.5 * (P[at + 1] - P[at]))
             seg1.append(pt + 0.5 * (P[at + 1] - P[at]))
     else:
-        # each patch's four boundary curves, at a quarter and three quarters of each
-        q = np.array([0.25, 0.75])
+        # each patch's four boundary curves at their middles (a curve two patches share
+        # once, by its middle rounded to 1e-9 of the diagonal); above
+        # MASSPROPS_PROBES_DENSE_TOLERANCE every k-th of them, as the loops' spacing
+        # thins (a patch set's patches are its only edges, and a coarse tolerance can
+        # only be failed by a feature of many)
         n = len(cp)
-        per_p = 2 if 16 * n <= tolerances.MASSPROPS_PROBES_MAX else 1
-        q = q[:per_p] if per_p == 2 else np.array([0.5])
         h = 1e-3
-        for s_, t_ in [(q, np.zeros_like(q)), (q, np.ones_like(q)),
-                       (np.zeros_like(q), q), (np.ones_like(q), q)]:
-            ss = np.tile(s_, n)
-            tt = np.tile(t_, n)
-            ii = np.repeat(np.arange(n), s_.size)
-            along_u = bool(np.all(t_ == t_[0]) and t_[0] in (0.0, 1.0)
-                           and not np.all(s_ == s_[0]))
-            ds, dt = (h, 0.0) if along_u else (0.0, h)
-            seg0.append(patch_derivatives(cp, ss - ds, tt - dt, ii)[0])
-            seg1.append(patch_derivatives(cp, ss + ds, tt + dt, ii)[0])
+        ii = np.arange(n)
+        for s0, t0, ds, dt in ((0.5, 0.0, h, 0.0), (0.5, 1.0, h, 0.0),
+                               (0.0, 0.5, 0.0, h), (1.0, 0.5, 0.0, h)):
+            S = np.full(n, s0)
+            T = np.full(n, t0)
+            seg0.append(patch_derivatives(cp, S - ds, T - dt, ii)[0])
+            seg1.append(patch_derivatives(cp, S + ds, T + dt, ii)[0])
+        P0, P1 = np.concatenate(seg0), np.concatenate(seg1)
+        key = np.round(0.5 * (P0 + P1) / (1e-9 * frame.diag)).astype(np.int64)
+        first = np.sort(np.unique(key, axis=0, return_index=True)[1])
+        keep = min(1.0, math.sqrt(tolerances.MASSPROPS_PROBES_DENSE_TOLERANCE / tolerance),
+                   tolerances.MASSPROPS_PROBES_MAX / (2.0 * max(first.size, 1)))
+        first = first[::max(1, int(math.ceil(1.0 / keep)))]
+        seg0, seg1 = [P0[first]], [P1[first]]
     if not seg0:
         return np.zeros(0), np.zeros(0)
     P0 = np.concatenate(seg0) - frame.center

@@ -1021,3 +1021,20 @@ def test_edge_probes_lie_beside_the_projected_loops():
     assert np.all(dist <= delta + slack)
     n_loops = sum(len(f.loops) for f in sm.faces)
     assert a.size >= 2 * tolerances.MASSPROPS_PROBES_PER_LOOP * n_loops * 0.9
+
+
+def test_edge_probes_of_a_raw_patch_set_are_counted():
+    """A raw patch set's edges are its patches' boundaries: each shared curve is probed
+    once, at its middle, and thinned above MASSPROPS_PROBES_DENSE_TOLERANCE like the loops.
+    (16 per patch before: 135k probes for the 8448-patch NURBS sphere as a raw array, which
+    made 1e-2 cast 142k rays in 0.64 s where it needs 7.6k.)"""
+    from solidray.massprops import edge_probes, ray_frame
+    from solidray.patchset import PatchSet
+    P = load_step(MODELS / "nurbs_sphere.step").patches.control_points
+    ps = PatchSet.from_patches(P)
+    fr = ray_frame(P)
+    dense = edge_probes(ps, ps, fr, 1e-4)[0].size
+    coarse = edge_probes(ps, ps, fr, 1e-2)[0].size
+    assert 3.5 * len(P) <= dense <= 4.2 * len(P)      # ~2 curves per patch, both sides
+    assert coarse <= 0.11 * dense + 2
+    assert mass_properties(P, 1e-2).total.rays < 20000
