@@ -496,6 +496,13 @@ def _in_hull(hx, hn, hr, p, pa, pb):
     return True
 
 
+def _control_point_boxes(cp):
+    """Per patch the min and max corner of its control points: ((P, 3), (P, 3))."""
+    # (over a (P, 3, 16) copy: numpy reduces the middle axes of (P, 4, 4, 3) ~3x slower)
+    per_patch = np.ascontiguousarray(cp.reshape(-1, 16, 3).transpose(0, 2, 1))
+    return per_patch.min(axis=2), per_patch.max(axis=2)
+
+
 def build_bvh(patches, direction=None) -> Bvh:
     """BVH over the control-point boxes of ``patches`` ((P, 4, 4, 3) float).
 
@@ -507,10 +514,7 @@ def build_bvh(patches, direction=None) -> Bvh:
     patch's loose 3D box lets through (about 3x fewer pairs on surfaces of revolution).
     """
     cp = check_patches(patches)
-    # (over a (P, 3, 16) copy: numpy reduces the middle axes of (P, 4, 4, 3) ~3x slower)
-    per_patch = np.ascontiguousarray(cp.reshape(-1, 16, 3).transpose(0, 2, 1))
-    plo = per_patch.min(axis=2)
-    phi = per_patch.max(axis=2)
+    plo, phi = _control_point_boxes(cp)
     hulls = None
     if direction is not None:
         # Normalized exactly as check_rays normalizes the rays' directions
@@ -939,10 +943,8 @@ def _checked_bvh(bvh, cp) -> "Bvh":
     key = (id(cp), cp.__array_interface__["data"][0], cp.shape)
     if getattr(bvh, "_checked", None) == key:
         return bvh
-    per_patch = cp.reshape(-1, 16, 3)
-    same = cp.shape[0] == 0 or (np.array_equal(per_patch.min(axis=1), bvh.boxes[:, 0])
-                                and np.array_equal(per_patch.max(axis=1), bvh.boxes[:, 1]))
-    if not same:
+    lo, hi = _control_point_boxes(cp)
+    if not (np.array_equal(lo, bvh.boxes[:, 0]) and np.array_equal(hi, bvh.boxes[:, 1])):
         raise ValueError("bvh was built for a different patch set")
     object.__setattr__(bvh, "_checked", key)
     return bvh

@@ -1294,35 +1294,34 @@ def check_step_file(path: str) -> None:
 _ENTITY = re.compile(rb"#(\d+)\s*=([^;]*);")
 
 
-def nested_length_unit(path: str):
-    """``(unit, the unit it is defined through)`` where the file's length unit is a
-    CONVERSION_BASED_UNIT whose factor is a LENGTH_MEASURE_WITH_UNIT in *another*
-    conversion-based unit (a FOOT of 12 INCH, legal STEP), else None.
-
-    OCCT's reader (7.9) resolves one level only and reads such a file at the wrong scale
-    (1 FOOT as 1 mm, 304.8x too small; ``test_nested_length_unit_is_refused`` checks that
-    it still does), so load_step refuses it rather than return wrong numbers.
-    """
-    with open(path, "rb") as fh:
-        return _nested_length_unit(fh.read())
-
-
 def _entities(text: bytes) -> dict:
     """``{id: body}`` of a STEP file's DATA entities (bytes, as written)."""
     return {int(m.group(1)): m.group(2) for m in _ENTITY.finditer(text)}
 
 
-def _nested_length_unit(text: bytes, ents=None):
-    """:func:`nested_length_unit` of the file's bytes."""
-    if text.count(b"CONVERSION_BASED_UNIT") < 2:
-        return None
-    ents = _entities(text) if ents is None else ents
-    units = {}   # length conversion-based units: id -> (name, id of the factor's measure)
+def _length_units(ents) -> dict:
+    """``{id: (NAME as written, id of its factor's measure)}`` of the length
+    CONVERSION_BASED_UNITs among the entities ``ents`` (:func:`_entities`)."""
+    units = {}
     for k, body in ents.items():
         if b"CONVERSION_BASED_UNIT" in body and b"LENGTH_UNIT" in body:
             m = re.search(rb"CONVERSION_BASED_UNIT\s*\(\s*'([^']*)'\s*,\s*#(\d+)", body)
             if m:
                 units[k] = (m.group(1).decode("latin-1"), int(m.group(2)))
+    return units
+
+
+def _nested_length_unit(ents):
+    """``(unit, the unit it is defined through)`` where the file's length unit (among its
+    entities ``ents``) is a CONVERSION_BASED_UNIT whose factor is a
+    LENGTH_MEASURE_WITH_UNIT in *another* conversion-based unit (a FOOT of 12 INCH, legal
+    STEP), else None.
+
+    OCCT's reader (7.9) resolves one level only and reads such a file at the wrong scale
+    (1 FOOT as 1 mm, 304.8x too small; ``test_nested_length_unit_is_refused`` checks that
+    it still does), so load_step refuses it rather than return wrong numbers.
+    """
+    units = _length_units(ents)
     for name, measure in units.values():
         refs = re.findall(rb"#(\d+)", ents.get(measure, b""))
         inner = units.get(int(refs[-1])) if refs else None
@@ -1390,10 +1389,10 @@ def _base_axis(a1, a2, a3):
     return np.array([d2, unit(v), d1])
 
 
-def non_rigid_placement(path: str):
+def _non_rigid_placement(ents):
     """``(entity id, what it does)`` of the first CARTESIAN_TRANSFORMATION_OPERATOR_3D in
-    the file that is not a rigid motion (a scale other than 1, a mirror: left-handed axes,
-    or a non-uniform one), else None.
+    the file (among its entities ``ents``, in file order) that is not a rigid motion (a
+    scale other than 1, a mirror: left-handed axes, or a non-uniform one), else None.
 
     Such an operator can place an assembly instance (in place of an
     ITEM_DEFINED_TRANSFORMATION) or a mapped item.  OCCT's reader (7.9,
@@ -1402,17 +1401,8 @@ def non_rigid_placement(path: str):
     180-degree rotation and a scale of 2 as none, 8x the volume off, with OCCT's own
     values agreeing, so load_step refuses the file rather than return wrong numbers.
     """
-    with open(path, "rb") as fh:
-        return _non_rigid_placement(fh.read())
-
-
-def _non_rigid_placement(text: bytes, ents=None):
-    """:func:`non_rigid_placement` of the file's bytes."""
     key = b"CARTESIAN_TRANSFORMATION_OPERATOR"
-    if key not in text:
-        return None
-    ents = _entities(text) if ents is None else ents
-    for k, body in sorted(ents.items()):
+    for k, body in ents.items():
         if key + b"_3D" not in body:
             continue
         if b"NON_UNIFORM" in body:
@@ -1461,21 +1451,13 @@ _SI_PREFIX = {b"EXA": 18, b"PETA": 15, b"TERA": 12, b"GIGA": 9, b"MEGA": 6, b"KI
               b"MICRO": -6, b"NANO": -9, b"PICO": -12, b"FEMTO": -15, b"ATTO": -18}
 
 
-def _length_unit_factors(text: bytes, ents=None) -> dict:
+def _length_unit_factors(ents) -> dict:
     """``{NAME (upper case): millimetres}`` of the file's length CONVERSION_BASED_UNITs
-    whose factor is a LENGTH_MEASURE_WITH_UNIT in an SI unit (what OCCT's reader applies;
-    the nested ones are :func:`nested_length_unit`'s)."""
-    if b"CONVERSION_BASED_UNIT" not in text:
-        return {}
-    ents = _entities(text) if ents is None else ents
+    (among its entities ``ents``) whose factor is a LENGTH_MEASURE_WITH_UNIT in an SI unit
+    (what OCCT's reader applies; the nested ones are :func:`_nested_length_unit`'s)."""
     out = {}
-    for body in ents.values():
-        if b"CONVERSION_BASED_UNIT" not in body or b"LENGTH_UNIT" not in body:
-            continue
-        m = re.search(rb"CONVERSION_BASED_UNIT\s*\(\s*'([^']*)'\s*,\s*#(\d+)", body)
-        if m is None:
-            continue
-        measure = ents.get(int(m.group(2)), b"")
+    for name, measure_id in _length_units(ents).values():
+        measure = ents.get(measure_id, b"")
         # (the value typed, LENGTH_MEASURE(25.4), or bare, 25.4: both are written)
         v = re.search(rb"MEASURE_WITH_UNIT\s*\(\s*(?:[A-Z_]+\s*\(\s*)?([-+0-9.EeDd]+)\s*\)?"
                       rb"\s*,\s*#(\d+)", measure)
@@ -1492,7 +1474,7 @@ def _length_unit_factors(text: bytes, ents=None) -> dict:
         power = 0 if si.group(2) is None else _SI_PREFIX.get(si.group(2))
         if power is None or not (math.isfinite(value) and value > 0.0):
             continue
-        out[m.group(1).decode("latin-1").strip().upper()] = value * 10.0 ** power * 1e3
+        out[name.strip().upper()] = value * 10.0 ** power * 1e3
     return out
 
 
@@ -1742,18 +1724,18 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         text = fh.read()
     ents = _entities(text) if (b"CONVERSION_BASED_UNIT" in text
                                or b"CARTESIAN_TRANSFORMATION_OPERATOR" in text) else {}
-    nested = _nested_length_unit(text, ents)
-    if nested is not None:
-        raise CadImportError(
-            f"{path}: its length unit {nested[0]!r} is defined through another "
-            f"conversion-based unit ({nested[1]!r}), which OCCT's reader does not apply "
-            f"(it reads such a file at the wrong scale); define {nested[0]!r} in SI units")
-    odd = _non_rigid_placement(text, ents)
-    if odd is not None:
-        raise CadImportError(
-            f"{path}: its CARTESIAN_TRANSFORMATION_OPERATOR_3D #{odd[0]} {odd[1]}, which "
-            f"OCCT's reader does not apply (it reads such a placement as a rotation); "
-            f"export the placed part as geometry instead")
+    nested = _nested_length_unit(ents)
+    odd = _non_rigid_placement(ents)
+    for found, what, why, remedy in (
+            (nested, "its length unit {0!r} is defined through another conversion-based "
+             "unit ({1!r})", "it reads such a file at the wrong scale",
+             "define {0!r} in SI units"),
+            (odd, "its CARTESIAN_TRANSFORMATION_OPERATOR_3D #{0} {1}",
+             "it reads such a placement as a rotation",
+             "export the placed part as geometry instead")):
+        if found is not None:
+            raise CadImportError(f"{path}: {what.format(*found)}, which OCCT's reader does "
+                                 f"not apply ({why}); {remedy.format(*found)}")
     warnings = []
     try:
         occt = []
@@ -1765,7 +1747,7 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     except Exception as exc:  # OCCT failures must not leak as other exception types
         raise CadImportError(f"{path}: OCCT failed while reading "
                              f"({type(exc).__name__}: {_one_line(exc)})") from None
-    units, unit_notes = _unit_labels(units, _length_unit_factors(text, ents))
+    units, unit_notes = _unit_labels(units, _length_unit_factors(ents))
     warnings += unit_notes
     file_unit = units[0] if units else "unknown"
     if len(units) > 1:

@@ -246,6 +246,15 @@ def _clip(x, lo, hi):
     return _minimum(_maximum(x, lo), hi)
 
 
+@njit(**_JIT, inline="always")
+def residual_floor(roundoff, mag, ox, oy, oz, t):
+    """What float64 leaves in a Newton residual |S(u, v) - o - t d| by itself:
+    ``roundoff`` (tolerances.NEWTON_ROUNDOFF) times ``mag + |o|_inf + |t|``, ``mag`` the
+    patch's largest |control-point coordinate|.  The one test of convergence, for
+    :func:`_polish` and the mass properties' ``newton`` term alike."""
+    return roundoff * (mag + max(abs(ox), abs(oy), abs(oz)) + abs(t))
+
+
 @njit(**_JIT)
 def _norm3(x0, x1, x2):
     # np.linalg.norm of a row of 3
@@ -687,7 +696,7 @@ def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, it
         if np.isnan(res):
             sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
             res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
-        floor = roundoff * (mag[p] + max(abs(ox), abs(oy), abs(oz)) + abs(tt))
+        floor = residual_floor(roundoff, mag[p], ox, oy, oz, tt)
         if not (np.isfinite(res) and res <= residual_rel * size[p] + floor
                 and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
             u[k] = _clip(u[k], 0.0, 1.0)

@@ -113,7 +113,7 @@ from .bezier import grid_derivatives
 
 from . import tolerances
 from .allhits import _n_threads, build_bvh, check_patches
-from .grouping import REASONS as _REASONS
+from .grouping import REASONS as _REASONS, residual_floor
 from .kernel import KernelConfig
 from .patchset import PatchSet
 
@@ -361,7 +361,7 @@ def _crossing_errors(cp, patch, u, v, t, t_lo, t_hi, normal, o, d, ray, bits, ne
         out[k, 0] = min(math.ldexp(big, -(bits + 1)) / cosv, cap)
         out[k, 1] = half
         # float64 rounding of the residual itself (tolerances.NEWTON_ROUNDOFF)
-        floor = roundoff * (mag + max(abs(o[r, 0]), abs(o[r, 1]), abs(o[r, 2])) + abs(t[k]))
+        floor = residual_floor(roundoff, mag, o[r, 0], o[r, 1], o[r, 2], t[k])
         if res <= newton_rel * big + floor:
             out[k, 2] = min((res + floor) / cosv, cap)
         else:

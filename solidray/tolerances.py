@@ -316,10 +316,11 @@ MASSPROPS_MAX_LEVEL = 18
 #: is trusted), while their whole content (area x the box's chord) exceeds the volume's
 #: tolerance.  Without that condition every run cast the ~22k rays this takes on a
 #: cylinder, so that a tolerance of 0.1 took as long as one of 0.01 (0.09-0.12 s; an OCCT
-#: mesh with trimesh gives 4e-4 in 0.014 s); with it 1e-1 casts 3.1-3.2k rays on the
-#: single parts of models/ in 0.02-0.07 s, errors 1.3e-6 to 3.4e-3 under estimates
-#: 5-90x larger (``python bench/massprops.py --tolerances 1e-1,1e-2,1e-3``), and 1e-6
-#: casts the same rays as before.
+#: mesh with trimesh gives 4e-4 in 0.014 s); with it 1e-1 casts 3.2-3.4k rays on most
+#: single parts of models/ (filleted_bracket 10.5k, plate_many_holes 7.8k, with the edge
+#: probes of session 13) in 0.03-0.11 s, every estimate above its error
+#: (``python bench/massprops.py --tolerances 1e-1,1e-2,1e-3``); at 1e-6 the condition
+#: changed no ray.
 MASSPROPS_STRUCTURE_LEVELS = 6
 
 #: ...and cells of several structure groups that no kink or fold model fits (three groups,
