@@ -2,9 +2,10 @@
 
 The method
 ----------
-All rays run in one fixed, generic direction :data:`DIRECTION` (not along an axis, an
-axis plane or a diagonal of the axes, so that no face of a typical CAD part is parallel to
-it).  Two more unit vectors ``e1, e2`` complete a right-handed orthonormal frame
+All rays of a solid run in one generic direction: :data:`DIRECTION` (not along an axis or
+an axis plane, so that no face of a typical CAD part is parallel to it), or, for a solid
+with faces along it or a large surface it grazes, the candidate :func:`choose_direction`
+picks.  Two more unit vectors ``e1, e2`` complete a right-handed orthonormal frame
 ``(e1, e2, d)``; a point is ``x = c + a e1 + b e2 + t d`` with ``c`` the centre of the
 solid's control-point box.  Along one ray (fixed ``a, b``) the solid is a union of spans
 ``[t_in, t_out]`` (:func:`solidray.grouping.spans`), and the integrals of
@@ -213,6 +214,177 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     max_chord = float(min(t_hi - t_lo, slab * (1.0 + 8.0 * np.finfo(float).eps)))
     return RayFrame(c, axes, lo, hi, t_lo, t_hi, t_lo - tolerances.MASSPROPS_START_REL * diag,
                     diag, max_chord)
+
+
+def _direction_candidates(n=240):
+    """(K, 3) float: DIRECTION, then the generic points of a golden-angle spiral of ``n``
+    over the upper half sphere (a direction and its opposite cast the same chords): those
+    at least 10 degrees off every axis plane, whose components' magnitudes differ by at
+    least 0.05 (no 45-degree diagonal plane) and at least 10 degrees off ``_AXIS_HINT``
+    (which ray_frame projects on the plane), in spiral order."""
+    out = [DIRECTION]
+    hint = _AXIS_HINT / np.linalg.norm(_AXIS_HINT)
+    off_plane = math.sin(math.radians(10.0))
+    golden = math.pi * (3.0 - math.sqrt(5.0))
+    for i in range(n):
+        z = 1.0 - (i + 0.5) / n
+        r = math.sqrt(1.0 - z * z)
+        phi = 0.5 + i * golden
+        d = np.array([r * math.cos(phi), r * math.sin(phi), z])
+        a = np.sort(np.abs(d))
+        if a[0] < off_plane or np.min(np.diff(a)) < 0.05:
+            continue
+        if abs(d @ hint) > math.cos(math.radians(10.0)):
+            continue
+        out.append(d)
+    return np.array(out)
+
+
+#: The ray directions :func:`choose_direction` picks from, DIRECTION first.
+DIRECTION_CANDIDATES = _direction_candidates()
+
+
+@njit(cache=True, nogil=True)
+def _edge_on(unit, dA, has, group, n_groups, dirs, c0):
+    """:func:`edge_on_areas`' sums from the unit normals ``unit (P, m, 3)``, their areas
+    ``dA (P, m)``, whether each has a normal ``has (P, m)``, the patches' face groups
+    ``group (P,)`` of ``n_groups`` and the directions ``dirs (K, 3)``."""
+    P, m = dA.shape
+    K = dirs.shape[0]
+    grazing = np.zeros(K)
+    cmax = np.zeros((n_groups, K))
+    garea = np.zeros(n_groups)
+    for p in range(P):
+        g = group[p]
+        for s in range(m):
+            garea[g] += dA[p, s]
+            if not has[p, s]:
+                continue    # (a pole's sample has no normal: it neither counts nor excuses)
+            for k in range(K):
+                c = abs(unit[p, s, 0] * dirs[k, 0] + unit[p, s, 1] * dirs[k, 1]
+                        + unit[p, s, 2] * dirs[k, 2])
+                if c < c0:
+                    grazing[k] += dA[p, s] * (1.0 - c / c0)
+                if c > cmax[g, k]:
+                    cmax[g, k] = c
+    walls = np.zeros(K)
+    for g in range(n_groups):
+        for k in range(K):
+            if cmax[g, k] < c0:
+                walls[k] += garea[g] * (1.0 - cmax[g, k] / c0)
+    return walls, grazing
+
+
+def edge_on_areas(control_points, directions, face=None) -> tuple[np.ndarray, np.ndarray,
+                                                                  float]:
+    """How much of a patch set's surface each direction sees edge-on.
+
+    Parameters
+    ----------
+    control_points : (P, 4, 4, 3) float
+    directions : (K, 3) float
+        Unit directions.
+    face : (P,) int, optional
+        Each patch's face (:class:`PatchSet`); -1, or no ``face``, makes a patch a face of
+        its own.
+
+    Returns
+    -------
+    walls : (K,) float
+        Per direction, the sum over faces of ``area * max(0, 1 - c / c0)``, with ``c`` the
+        largest ``|n . d|`` over the face's sample normals (unit, 3 x 3 Gauss points a
+        patch) and ``c0 = tolerances.MASSPROPS_EDGE_ON_COS``: a face that holds the
+        direction (a plane, a cylinder along it) counts whole, one whose normals turn
+        through the edge-on ones (a silhouette crosses it) not at all.
+    grazing : (K,) float
+        The sum over the sample points of ``dA * max(0, 1 - |n . d| / c0)``: the surface
+        seen nearly edge-on, walls and the bands about silhouettes alike.
+    area : float
+        The surface's area by the same rule (trimmed faces count their whole patches).
+    """
+    cp = np.asarray(control_points, float)
+    P = cp.shape[0]
+    gx, gw = _gauss(3)
+    _, Su, Sv = grid_derivatives(cp, gx, gx)
+    n = np.cross(Su, Sv).reshape(P, 9, 3)
+    ln = np.linalg.norm(n, axis=-1)
+    dA = ln * np.outer(gw, gw).ravel()
+    unit = np.divide(n, ln[..., None], out=np.zeros_like(n), where=ln[..., None] > 0.0)
+    # Faces: a patch of face -1 is its own
+    f = np.full(P, -1, np.int64) if face is None else np.asarray(face, np.int64)
+    key = np.where(f >= 0, f, -1 - np.arange(P))
+    _, group = np.unique(key, return_inverse=True)
+    walls, grazing = _edge_on(unit, dA, ln > 0.0, group.astype(np.int64),
+                              int(group.max()) + 1 if P else 0,
+                              np.ascontiguousarray(directions, dtype=np.float64),
+                              tolerances.MASSPROPS_EDGE_ON_COS)
+    return walls, grazing, float(dA.sum())
+
+
+def choose_direction(control_points, face=None) -> np.ndarray:
+    """The ray direction for one solid: DIRECTION, unless the solid shows it much of its
+    surface edge-on.
+
+    A face that holds the rays' direction is a step in the chord, which the quadrature
+    resolves only at first order, and a surface seen at a grazing angle over a large area
+    makes every ray there graze it (a box whose four faces hold DIRECTION took 19x the
+    rays of another direction at 1e-4; models/loft.step, whose side DIRECTION grazes,
+    2.6x at 1e-5).  From :func:`edge_on_areas` of :data:`DIRECTION_CANDIDATES`
+    (thresholds in tolerances.py):
+
+    * walls under DIRECTION over ``MASSPROPS_EDGE_ON_WALLS`` of the surface, and a
+      candidate with at most ``MASSPROPS_EDGE_ON_GAIN`` of them: the candidate nearest
+      DIRECTION whose walls are under that share (or the least of any candidate's) and
+      whose grazing is no more than DIRECTION's (near DIRECTION: the rest of the part is
+      seen as before; a raw patch set's small patches about a silhouette count as walls,
+      alike from every side);
+    * else grazing over ``MASSPROPS_EDGE_ON_GRAZING``: the candidate of least grazing if
+      that is at most the gain of DIRECTION's and its walls no more;
+    * else, or when no candidate qualifies, DIRECTION.
+
+    The first of equals wins, and it depends on the control points only, so a solid always
+    gets the same direction.
+
+    Parameters
+    ----------
+    control_points : (P, 4, 4, 3) float
+    face : (P,) int, optional
+        Each patch's face (:class:`PatchSet`; -1 or none: a face of its own).
+
+    Returns
+    -------
+    (3,) float
+        A unit direction (a copy).
+    """
+    cand = DIRECTION_CANDIDATES
+    walls, grazing, area = edge_on_areas(control_points, cand, face)
+    gain = tolerances.MASSPROPS_EDGE_ON_GAIN
+    if (walls[0] > tolerances.MASSPROPS_EDGE_ON_WALLS * area
+            and walls.min() <= gain * walls[0]):
+        few = max(tolerances.MASSPROPS_EDGE_ON_WALLS * area, float(walls.min()))
+        ok = np.flatnonzero((walls <= few) & (grazing <= grazing[0]))
+        if ok.size:
+            near = np.abs(cand[ok] @ DIRECTION)
+            return cand[ok[int(np.argmax(near))]].copy()
+    elif grazing[0] > tolerances.MASSPROPS_EDGE_ON_GRAZING * area:
+        ok = np.flatnonzero((grazing <= gain * grazing[0]) & (walls <= walls[0]))
+        if ok.size:
+            return cand[ok[int(np.argmin(grazing[ok]))]].copy()
+    return DIRECTION.copy()
+
+
+def _check_direction(direction):
+    """None, or a finite non-zero (3,) vector, normalized."""
+    if direction is None:
+        return None
+    try:
+        d = np.asarray(direction, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"direction must be 3 numbers, got {direction!r}") from None
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.any(d != 0.0):
+        raise ValueError(f"direction must be 3 finite numbers, not all zero, got {direction!r}")
+    d = d / np.max(np.abs(d))      # (so that neither 1e308 nor 1e-320 over- or underflows)
+    return d / np.linalg.norm(d)
 
 
 def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None,
@@ -2109,6 +2281,9 @@ class SolidProperties:
     rays, patches, inconsistent_rays, repaired_rays : int
     seconds : float
     converged : bool
+    direction : (3,) float or None
+        The unit direction of this solid's rays (:func:`choose_direction`); None for the
+        total.
     """
 
     name: str
@@ -2127,6 +2302,7 @@ class SolidProperties:
     converged: bool = True
     cells: int = 0
     max_level: int = 0
+    direction: np.ndarray | None = None
 
     def as_dict(self) -> dict:
         """The JSON form (docs/massprops.md)."""
@@ -2142,6 +2318,8 @@ class SolidProperties:
             "rays": self.rays, "patches": self.patches,
             "inconsistent_rays": self.inconsistent_rays, "repaired_rays": self.repaired_rays,
             "converged": self.converged, "seconds": self.seconds,
+            "direction": (None if self.direction is None
+                          else [float(x) for x in self.direction]),
         }
 
 
@@ -2159,7 +2337,9 @@ class MassProperties:
     seconds : float
         Wall time of the computation (import excluded).
     file : str or None
-    direction : (3,) float
+    direction : (3,) float or None
+        The rays' unit direction when every solid has the same (each solid's own is its
+        ``direction``), else None.
     config : KernelConfig
     warnings : list of str
     import_seconds : float
@@ -2178,7 +2358,7 @@ class MassProperties:
     density: float
     seconds: float
     file: str | None = None
-    direction: np.ndarray = field(default_factory=lambda: DIRECTION.copy())
+    direction: np.ndarray | None = field(default_factory=lambda: DIRECTION.copy())
     config: KernelConfig | None = None
     warnings: list = field(default_factory=list)
     import_seconds: float = 0.0
@@ -2189,7 +2369,8 @@ class MassProperties:
         return {"file": self.file, "unit": self.unit, "file_unit": self.file_unit,
                 "tolerance": self.tolerance,
                 "density": self.density, "seconds": self.seconds,
-                "direction": [float(x) for x in self.direction],
+                "direction": (None if self.direction is None
+                              else [float(x) for x in self.direction]),
                 "solids": [s.as_dict() for s in self.solids], "total": self.total.as_dict(),
                 "warnings": list(self.warnings)}
 
@@ -2392,7 +2573,7 @@ def _check_max_rays(x):
 
 def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, solid=None,
                     config: KernelConfig | None = None, refine=True, threads=None,
-                    max_rays=None, progress=None) -> MassProperties:
+                    max_rays=None, progress=None, direction=None) -> MassProperties:
     """Mass properties of solids by adaptive ray casting.
 
     Parameters
@@ -2424,12 +2605,16 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         Ray budget per solid (default ``MASSPROPS_MAX_RAYS``).
     progress : callable, optional
         ``progress(fraction_done, text)``.
+    direction : (3,) float, optional
+        The rays' direction for every solid (need not be unit length).  Default: per solid,
+        :func:`choose_direction` (DIRECTION unless a face of the solid holds it).
 
     Returns
     -------
     MassProperties
     """
     tolerance = _check_tolerance(tolerance)
+    direction = _check_direction(direction)
     density = _check_density(density)
     max_rays = _check_max_rays(max_rays)
     if progress is not None and not callable(progress):
@@ -2455,7 +2640,8 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         try:
             frame, _, fixed, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
                                                  threads, volume_only=volume_only,
-                                                 max_rays=max_rays, progress=prog)
+                                                 max_rays=max_rays, progress=prog,
+                                                 direction=direction)
         except InconsistentSolidError as e:
             hint = _coarse_fit_note(fit_rel[k])
             raise InconsistentSolidError(
@@ -2475,7 +2661,8 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays,
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
-                            converged=q.converged, cells=q.cells, max_level=q.max_level)
+                            converged=q.converged, cells=q.cells, max_level=q.max_level,
+                            direction=frame.axes[2].copy())
         ee = res.error_estimate
         imax = max(float(np.max(np.abs(res.principal_moments))), np.finfo(float).tiny)
         refs = {"volume": max(abs(res.volume), np.finfo(float).tiny),
@@ -2518,8 +2705,10 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                          f"range (mass {total.mass:.3g})")
     if progress is not None:
         progress(1.0, "done")
+    dirs = [r.direction for r in results]
+    common = dirs[0].copy() if all(np.array_equal(x, dirs[0]) for x in dirs) else None
     return MassProperties(results, total, unit, tolerance, density, seconds, file,
-                          DIRECTION.copy(), cfg, warnings, import_s, rcfg, file_unit)
+                          common, cfg, warnings, import_s, rcfg, file_unit)
 
 
 #: Rays per side of the grid that looks for overlapping solids, and the most pairs checked.
@@ -2591,13 +2780,16 @@ def _check_scale(ps: PatchSet) -> None:
 
 
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
-                      volume_only=False, max_rays=None, progress=None):
+                      volume_only=False, max_rays=None, progress=None, direction=None):
     """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
     each) and :class:`QuadratureResult`, as :func:`mass_properties` computes them
     (``src, ps, fit_of`` a part of :func:`_prepare`, ``fit_of`` its (F, 2) per-face fit
-    errors and edge gaps; ``cfg, rcfg`` the chip's and the repair casts' configurations)."""
+    errors and edge gaps; ``cfg, rcfg`` the chip's and the repair casts' configurations;
+    ``direction`` the rays', default :func:`choose_direction`'s)."""
     _check_scale(ps)
-    frame = ray_frame(ps.control_points)
+    if direction is None:
+        direction = choose_direction(ps.control_points, ps.face)
+    frame = ray_frame(ps.control_points, direction)
     one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
     cast = _make_caster(one, cfg, refine, threads, rcfg)
     # The fit's error and the CAD model's own gaps at its edges: area x distance per face
@@ -2609,14 +2801,15 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     return frame, cast, fixed, q
 
 
-def _quadrature(source, tolerance, *, max_rays=None, threads=None):
+def _quadrature(source, tolerance, *, max_rays=None, threads=None, direction=None):
     """``(frame, cast, QuadratureResult)`` of the first solid of ``source`` at
     ``tolerance`` with the defaults of :func:`mass_properties` (its chip configuration,
     Newton, repair casts): for looking inside its quadtree (``bench/massprops.py``, tests)."""
     _, src, ps, fit_of = _prepare(source, None, tolerance)[0][0]
     cfg = kernel_config(tolerance)
     frame, cast, _, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, repair_config(cfg),
-                                          True, threads, max_rays=max_rays)
+                                          True, threads, max_rays=max_rays,
+                                          direction=_check_direction(direction))
     return frame, cast, q
 
 
@@ -2718,6 +2911,14 @@ def _positive_float(text):
     return x
 
 
+def _direction_arg(text):
+    import argparse
+    try:
+        return _check_direction([float(x) for x in text.split(",")])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{e} (as X,Y,Z)") from None
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("file", help="STEP file")
     parser.add_argument("--tolerance", type=_positive_float, default=1e-6,
@@ -2734,6 +2935,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-rays", type=int, default=None, metavar="N",
                         help="ray budget per solid (default %d); past it the result is "
                              "reported as not converged" % tolerances.MASSPROPS_MAX_RAYS)
+    parser.add_argument("--direction", type=_direction_arg, default=None, metavar="X,Y,Z",
+                        help="the rays' direction for every solid (default: per solid, "
+                             "a generic one that no face of the solid holds)")
     parser.add_argument("--threads", type=int, default=None, help=argparse_suppress())
 
 
@@ -2810,7 +3014,8 @@ def run(args) -> int:
         with np.errstate(over="ignore", invalid="ignore"):
             mp = mass_properties(model, tol, rho, volume_only=args.volume_only,
                                  solid=args.solid, threads=getattr(args, "threads", None),
-                                 max_rays=max_rays, progress=bar)
+                                 max_rays=max_rays, progress=bar,
+                                 direction=getattr(args, "direction", None))
     finally:
         bar.close()
     mp.import_seconds = t_import
@@ -2843,7 +3048,9 @@ def _table(mp: MassProperties, model, ref, diag, t_import, ref_s) -> str:
     u = mp.unit
     lines = [f"{model.path}: lengths in {u} (file unit {model.file_unit}), density {mp.density:g} "
              f"(mass unit: density x {u}^3), tolerance {mp.tolerance:g}",
-             f"rays along {_fmt3(mp.direction)}; chip L={mp.config.bits}, D={mp.config.max_depth}"
+             ("rays along " + (_fmt3(mp.direction) if mp.direction is not None
+                               else "each solid's own direction")
+              + f"; chip L={mp.config.bits}, D={mp.config.max_depth}")
              + (f" (D={mp.repair_config.max_depth} for rays in doubt)" if mp.repair_config else "")
              + "; "
              f"inertia about the centre of mass, global axes, diag int(y2+z2) dm, "
@@ -2867,7 +3074,9 @@ def _table(mp: MassProperties, model, ref, diag, t_import, ref_s) -> str:
         for i in range(3):
             lines.append(f"    axis {i + 1}          {_fmt3(p.principal_axes[:, i])}")
         lines.append(f"  rays {p.rays}, patches {p.patches}, inconsistent rays {p.inconsistent_rays} "
-                     f"(repaired {p.repaired_rays}), quadtree cells {p.cells}")
+                     f"(repaired {p.repaired_rays}), quadtree cells {p.cells}"
+                     + (f", along {_fmt3(p.direction)}" if mp.direction is None
+                        and p.direction is not None else ""))
         terms = ee["terms"]
         lines.append("  error budget      " + "  ".join(
             f"{t}{'' if t in ee['counted'] else '*'}: V {terms[t]['volume']:.1e}"

@@ -257,9 +257,10 @@ MASSPROPS_QUADRATURE_FLOOR = 0.25
 MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
 #: ...and for a cell that holds a step (two structure groups whose chords do not meet: a
-#: wall along the rays, which the generic DIRECTION avoids for typical parts but a wall
-#: built along it has): the chord jumps, the error is the band between the groups, and
-#: of it two of the four children hold half each, r = 1/2, r / (1 - r) = 1.  (Session
+#: wall along the rays, which massprops.choose_direction turns away from where it is much
+#: of a solid's surface, but a small one, or one along a direction given, remains): the
+#: chord jumps, the error is the band between the groups, and of it two of the four
+#: children hold half each, r = 1/2, r / (1 - r) = 1.  (Session
 #: 13: a sealed void along the rays straddled by them came out 1.07x its estimate with
 #: 0.55.)
 MASSPROPS_STEP_ERROR_FACTOR = 1.0
@@ -270,6 +271,34 @@ MASSPROPS_STEP_ERROR_FACTOR = 1.0
 #: near 1 can take an extra round, while a small one spends rays on leaves that were
 #: already good enough.
 MASSPROPS_SPLIT_GOAL = 0.85
+
+#: Choosing each solid's ray direction (massprops.choose_direction).  A face that holds the
+#: rays' direction, or nearly, is a wall along them: its chord is a step, or a ramp too
+#: narrow to resolve, and cells across it converge at first order; a surface the rays
+#: graze over a large area makes them all graze it.  Measured (session 14): a 30 x 20 x
+#: 10 box at 1e-4 whose four faces are 0.05, 0.2, 1 and 3 degrees off the rays cost 866k,
+#: 525k, 208k and 117k rays, where a direction that no face holds costs 54k;
+#: models/loft.step at 1e-5 cost 492k rays in 10.5 s along DIRECTION and 194k in 2.2 s
+#: along a direction that grazes 7x less of it.  So a surface point whose |n . d| is below
+#: MASSPROPS_EDGE_ON_COS (5 degrees) counts as edge-on, weighted by 1 - |n . d| / that
+#: (massprops.edge_on_areas: whole faces for walls, points for grazing), and a solid gets
+#: another of massprops.DIRECTION_CANDIDATES when, under DIRECTION, its walls exceed
+#: MASSPROPS_EDGE_ON_WALLS or its grazing MASSPROPS_EDGE_ON_GRAZING of its surface: the
+#: nearest direction whose walls are under that share, or the least grazing one if it
+#: grazes at most MASSPROPS_EDGE_ON_GAIN of DIRECTION's (massprops.choose_direction).  A silhouette's band alone differs less between directions, and
+#: turning away from it was no gain: a cylinder's 2.7x less grazing cost 1% fewer rays at
+#: 1e-5, box_with_holes' 2.6x less 22% more; a 100 x 60 x 40 box with a 10 mm hole and 2
+#: mm chamfers on its vertical edges (which DIRECTION sees 1.6 degrees off edge-on) 26%
+#: more along the least-grazing direction at 1e-4.  So walls send a solid to the nearest
+#: direction without them, and grazing alone must be large (loft: 11% of its surface, 30x
+#: less along the least-grazing candidate) and another direction must graze 10x less (a
+#: cylinder's band is sin(angle to its axis) narrower across it: 2.7x from DIRECTION in
+#: theory, 4.8x as sampled on a cylinder fitted coarsely, which then cast 2x fewer
+#: inconsistent rays at its rims).
+MASSPROPS_EDGE_ON_COS = 0.08715574274765817   # sin(5 degrees)
+MASSPROPS_EDGE_ON_WALLS = 1e-3
+MASSPROPS_EDGE_ON_GRAZING = 0.02
+MASSPROPS_EDGE_ON_GAIN = 0.1
 
 #: The projection rectangle is the control points' projection widened by this fraction of
 #: the diagonal, so that no ray runs exactly along the box's edge.

@@ -200,6 +200,98 @@ def test_direction_is_generic():
     assert len({round(abs(x), 3) for x in d}) == 3     # no 45-degree diagonal plane
 
 
+def _rotation_taking_z_to(d, spin=0.3):
+    """A rotation (3, 3) taking e_z to the unit vector d, turned by ``spin`` about it first."""
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    c, s = math.cos(spin), math.sin(spin)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    e1 = np.cross([0.0, 1.0, 0.0], d)
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(d, e1), d]) @ Rz
+
+
+def _box_along(d, size=(30.0, 20.0, 10.0)):
+    """A box (raw patches) whose four side faces hold the direction d, with its exact
+    volume, centre and inertia (OCCT convention)."""
+    from solids import cube
+    R = _rotation_taking_z_to(d)
+    a = np.array(size)
+    P = ((cube() - 0.5) * a) @ R.T + np.array([1.0, 2.0, 3.0])
+    V = float(np.prod(a))
+    C = R @ np.diag(V * a * a / 12.0) @ R.T
+    return P, V, np.array([1.0, 2.0, 3.0]), np.trace(C) * np.eye(3) - C
+
+
+def test_choose_direction_avoids_walls_along_the_rays():
+    """A face that holds the rays' direction is a step in the chord (session 14, a helper's
+    hunt: a box whose four faces hold DIRECTION did not converge at 1e-4 in 1M rays, nor
+    0.05 degrees off).  Such a solid gets another direction, which no face holds; an
+    axis-aligned box, a torus and a box whose faces are 7 degrees off keep DIRECTION."""
+    from solids import cube
+    from solidray.massprops import DIRECTION_CANDIDATES, choose_direction, edge_on_areas
+    c0 = tolerances.MASSPROPS_EDGE_ON_COS
+    cand = DIRECTION_CANDIDATES
+    assert np.array_equal(cand[0], DIRECTION)
+    assert np.allclose(np.linalg.norm(cand, axis=1), 1.0)
+    a = np.sort(np.abs(cand[1:]), axis=1)
+    assert a[:, 0].min() > 0.17 and np.diff(a, axis=1).min() >= 0.05   # generic, all
+    def tilted(deg):
+        # DIRECTION turned by deg in the box's diagonal plane (both side normals move)
+        t = math.radians(deg)
+        return _rotation_taking_z_to(DIRECTION) @ np.array(
+            [math.sin(t) / math.sqrt(2.0), math.sin(t) / math.sqrt(2.0), math.cos(t)])
+
+    for tilt in (0.0, 0.05, 3.0):
+        P = _box_along(tilted(tilt))[0]
+        walls, grazing, area = edge_on_areas(P, cand[:1])
+        assert walls[0] > 0.1 * area            # four of six faces, 3 / 5.5 of the area
+        got = choose_direction(P)
+        assert not np.array_equal(got, DIRECTION)
+        normals = np.cross(P[:, 3, 0] - P[:, 0, 0], P[:, 0, 3] - P[:, 0, 0])
+        normals /= np.linalg.norm(normals, axis=1)[:, None]
+        assert np.abs(normals @ got).min() > c0, tilt
+    # 10 degrees in the diagonal plane: the side faces 7.1 degrees off the rays
+    assert np.array_equal(choose_direction(_box_along(tilted(10.0))[0]), DIRECTION)
+    assert np.array_equal(choose_direction(cube()), DIRECTION)
+    assert np.array_equal(choose_direction(torus()), DIRECTION)
+
+
+def test_box_with_walls_along_direction_converges():
+    """The box of the test above at 1e-4: it took 1.02M rays along DIRECTION and stopped
+    unconverged (volume 1.1x, inertia 2.6x the tolerance); along its own direction it
+    converges, the estimate bounds the exact error, and the direction is reported."""
+    P, V, c, I = _box_along(DIRECTION)
+    mp = mass_properties(P, 1e-4)
+    t = mp.solids[0]
+    assert t.converged and t.rays < 200_000, t.rays
+    assert not np.array_equal(t.direction, DIRECTION)
+    assert np.array_equal(mp.direction, t.direction)
+    assert mp.as_dict()["solids"][0]["direction"] == [float(x) for x in t.direction]
+    err, est, rel = check_against(mp.total, V, c, I, float(np.linalg.norm([30, 20, 10])))
+    for k in err:
+        assert err[k] <= est[k], (k, err[k], est[k])
+    # the same along DIRECTION when asked for, to the budget
+    forced = mass_properties(P, 1e-4, max_rays=150_000, direction=2.0 * DIRECTION)
+    assert np.allclose(forced.solids[0].direction, DIRECTION, rtol=0, atol=1e-15)
+    assert not forced.solids[0].converged
+
+
+@pytest.mark.parametrize("bad", [(0, 0, 0), (1, 2), (1, np.nan, 0), (np.inf, 0, 1), "up",
+                                 [[1, 2, 3]]])
+def test_direction_argument_checked(bad):
+    from solids import cube
+    with pytest.raises(ValueError, match="direction"):
+        mass_properties(cube(), 1e-2, direction=bad)
+
+
+def test_direction_argument_normalized():
+    from solidray.massprops import _check_direction
+    assert np.allclose(_check_direction((1e308, 1e308, 1e308)), 3 ** -0.5, rtol=1e-15)
+    assert np.allclose(_check_direction((5e-324, 0, 0)), (1, 0, 0))
+    d = (0.3, -0.2, 0.9)
+    assert np.allclose(_check_direction(d), np.array(d) / np.linalg.norm(d), rtol=1e-15)
+
+
 @pytest.mark.parametrize("size", [(1.0, 1.0, 1.0), (100.0, 60.0, 0.01), (0.5, 40.0, 3.0)])
 def test_max_chord_bounds_every_ray_through_the_box(size):
     from solids import cube
@@ -701,7 +793,8 @@ def test_feature_between_the_rays_is_seen(tmp_path, kind):
     not meet: at the kink-and-fold factor its estimate was 0.94 of the error, at the
     step's (tolerances.MASSPROPS_STEP_ERROR_FACTOR) 1.6x it."""
     path, V = _cube_with_feature_along_the_rays(tmp_path, kind)
-    mp = mass_properties(path, 1e-4)
+    # (along DIRECTION, which the feature holds: choose_direction would turn away from it)
+    mp = mass_properties(path, 1e-4, direction=DIRECTION)
     assert abs(mp.total.volume - V) <= mp.total.error_estimate["volume"], (
         kind, mp.total.volume - V, mp.total.error_estimate["volume"])
 
@@ -847,6 +940,19 @@ def test_cli_absurd_options(commands, argv, capsys):
     # argparse: the usage, then one line naming the problem
     assert err[-1].startswith("solidray massprops: error: argument --")
     assert "positive" in err[-1]
+
+
+def test_cli_direction(commands, capsys):
+    rc = commands(["massprops", str(MODELS / "cone.step"), "--tolerance", "1e-2", "--json",
+                   "--direction", "1,2,3"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    want = (np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0)).tolist()
+    assert np.allclose(doc["direction"], want) and np.allclose(doc["solids"][0]["direction"], want)
+    with pytest.raises(SystemExit) as exc:
+        commands(["massprops", str(MODELS / "cone.step"), "--direction", "1,0"])
+    assert exc.value.code == 2
+    assert "--direction" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_cli_unknown_solid(commands, capsys):
