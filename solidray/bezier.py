@@ -45,8 +45,7 @@ def grid_points(control_points, s, t):
     -------
     (P, a, b, 3) float
     """
-    return np.einsum("ai,bj,pijk->pabk", bernstein(s)[0], bernstein(t)[0], control_points,
-                     optimize=True)
+    return _tensor(bernstein(s)[0], bernstein(t)[0], control_points)
 
 
 def grid_derivatives(control_points, s, t):
@@ -58,10 +57,30 @@ def grid_derivatives(control_points, s, t):
     """
     bs, dbs = bernstein(s)
     bt, dbt = bernstein(t)
-    S = np.einsum("ai,bj,pijk->pabk", bs, bt, control_points, optimize=True)
-    Ss = np.einsum("ai,bj,pijk->pabk", dbs, bt, control_points, optimize=True)
-    St = np.einsum("ai,bj,pijk->pabk", bs, dbt, control_points, optimize=True)
+    # (contract v first, once for the values and once for the v-derivatives, then u)
+    cp = np.asarray(control_points, dtype=np.float64)
+    qv = _contract_v(bt, cp)
+    S = _contract_u(bs, qv)
+    Ss = _contract_u(dbs, qv)
+    St = _contract_u(bs, _contract_v(dbt, cp))
     return S, Ss, St
+
+
+def _contract_v(bt, cp):
+    """(P, 4, b, 3): sum_j bt[b, j] cp[p, i, j, k], as matrix products."""
+    P = cp.shape[0]
+    return np.matmul(bt, cp.reshape(P * 4, 4, 3)).reshape(P, 4, bt.shape[0], 3)
+
+
+def _contract_u(bs, q):
+    """(P, a, b, 3): sum_i bs[a, i] q[p, i, b, k]."""
+    P, _, nb, _ = q.shape
+    return np.matmul(bs, q.reshape(P, 4, nb * 3)).reshape(P, bs.shape[0], nb, 3)
+
+
+def _tensor(bs, bt, cp):
+    """(P, a, b, 3): sum_ij bs[a, i] bt[b, j] cp[p, i, j, k]."""
+    return _contract_u(bs, _contract_v(bt, np.asarray(cp, dtype=np.float64)))
 
 
 @njit(cache=True, nogil=True)
