@@ -98,7 +98,13 @@ class Crossings:
         separate at its depth.
     polished : (n,) bool
         Newton (``refine``) converged on every intersection that makes it up, so ``t`` is
-        the float64 root; elsewhere ``t`` is the chip's average.
+        the float64 root; elsewhere ``t`` is the chip's average, or, for an entry or exit
+        where the ray runs along the surface (some of its results grazing: it lies in a
+        face for a stretch), the end of that run on the solid's inside (the interior's
+        span, as a ray lying in a face from outside is a touch): for an entry ``t_hi``,
+        or the last Newton root in it if that lies within a result box of ``t_hi`` (where
+        the run meets a face across the ray, at an edge); for an exit ``t_lo`` or the
+        first root.
     """
 
     ray: np.ndarray
@@ -630,7 +636,7 @@ def _intersections(ray, patch, u0, u1, v0, v1, t_in, t_out):
 
 @njit(**_JIT)
 def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, iterations,
-            residual_rel, roundoff, band, step_stop):
+            residual_rel, roundoff, band, step_stop, grazing_cos):
     """Newton on S(u, v) - o - t d = 0 from the chip's averages, in place.
 
     Where it converges (residual at most ``residual_rel`` of the patch's size plus its
@@ -639,8 +645,11 @@ def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, it
     intersection's t-interval by ``band`` around it; a converged root off the domain by
     more than ``band`` (in world distance) drops the intersection (``keep``): the ray only
     passed through the chip's padding, which is what lets a crack show.  Elsewhere
-    (tangencies, where the Jacobian is singular) the averages stay.  (u, v) end clipped to
-    [0, 1].
+    (tangencies, where the Jacobian is singular) the averages stay, and so they do where
+    the ray lies in the surface (``|n . d| <= grazing_cos`` at the last step, n the unit
+    normal: every point of the run solves the system, and Newton wandered along it, off
+    the patch at times, which dropped the run and made an in-face ray's entry and exit of
+    the edges it passed).  (u, v) end clipped to [0, 1].
 
     Parameters
     ----------
@@ -672,6 +681,7 @@ def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, it
         dx, dy, dz = d[ray[k], 0], d[ray[k], 1], d[ray[k], 2]
         uu, vv, tt = u[k], v[k], t[k]
         res = np.nan   # the residual at (uu, vv, tt), once known
+        ux = uy = uz = vx = vy = vz = 0.0
         for _ in range(iterations):
             sx, sy, sz, ux, uy, uz, vx, vy, vz = eval_patch_at(cp, p, uu, vv)
             rx, ry, rz = sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz
@@ -697,8 +707,12 @@ def _polish(cp, size, mag, patch, ray, o, d, u, v, t, t_lo, t_hi, keep, done, it
             sx, sy, sz, _, _, _, _, _, _ = eval_patch_at(cp, p, uu, vv)
             res = _norm3(sx - ox - tt * dx, sy - oy - tt * dy, sz - oz - tt * dz)
         floor = residual_floor(roundoff, mag[p], ox, oy, oz, tt)
-        if not (np.isfinite(res) and res <= residual_rel * size[p] + floor
-                and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
+        # (the normal at the last step's start: the ray along the tangent plane there?)
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        nn = _norm3(nx, ny, nz)
+        lies = nn > 0.0 and abs(nx * dx + ny * dy + nz * dz) <= grazing_cos * nn
+        if lies or not (np.isfinite(res) and res <= residual_rel * size[p] + floor
+                        and abs(uu - 0.5) < 1.0 and abs(vv - 0.5) < 1.0):
             u[k] = _clip(u[k], 0.0, 1.0)
             v[k] = _clip(v[k], 0.0, 1.0)
             continue
@@ -883,6 +897,27 @@ def _classify(cp, sign, ray, patch, u0, u1, v0, v1, t_in, t_out, normal, d, cros
 
 
 @njit(**_JIT)
+def _grazing_runs(cp, sign, ray, patch, u0, u1, v0, v1, normal, d, crossing, ask,
+                  grazing_cos, degenerate_rel):
+    """(n_groups,) bool: which of the crossings ``ask`` ((n_groups,) bool) hold a grazing
+    result (exact outward normal with ``|n . d| <= grazing_cos``, as :func:`_classify`
+    tells): the ray runs along the surface there.  Arguments as :func:`_classify`."""
+    out = np.zeros(ask.shape[0], np.bool_)
+    for i in range(ray.shape[0]):
+        g = crossing[i]
+        if g < 0 or not ask[g] or out[g]:
+            continue
+        p = patch[i]
+        r = ray[i]
+        n0, n1, n2 = _outward_normal(cp, p, sign[p], 0.5 * (u0[i] + u1[i]),
+                                     0.5 * (v0[i] + v1[i]), normal[i, 0], normal[i, 1],
+                                     normal[i, 2], degenerate_rel)
+        if abs(_dot3(n0, n1, n2, d[r, 0], d[r, 1], d[r, 2])) <= grazing_cos:
+            out[g] = True
+    return out
+
+
+@njit(**_JIT)
 def _folded(sign, ray, patch, normal, d, crossing, n_groups):
     """(n_groups,) bool: the crossing has results whose oriented chip normals point both
     with and against the ray (``sign * n . d`` of both signs)."""
@@ -1042,7 +1077,8 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
         size = patches.boxes[0]
         _polish(cp_all, size, patches.magnitude, i_patch, i_ray, o, d, iu, iv, it, t_lo,
                 t_hi, keep, done, tolerances.NEWTON_STEPS, tolerances.NEWTON_RESIDUAL_REL,
-                tolerances.NEWTON_ROUNDOFF, float(band), tolerances.NEWTON_STEP_STOP)
+                tolerances.NEWTON_ROUNDOFF, float(band), tolerances.NEWTON_STEP_STOP,
+                tolerances.GRAZING_COS)
     # Step 2: trimming
     face = patches.face[i_patch]
     trimmed = face >= 0
@@ -1069,6 +1105,30 @@ def crossings_from_hits(hits: Hits, patches: PatchSet, origins, directions, *,
     kept = group >= 0
     polished = np.bincount(group[kept], weights=~done[kept],
                            minlength=g_first.shape[0]) == 0
+    # An entry or exit that runs along the surface (a ray lying in a face for a stretch,
+    # then going in or out): the interior begins after the run, or ends where it begins;
+    # its average would put it mid-run
+    ask = ~polished & (net != 0)
+    if ask.any():
+        run = _grazing_runs(cp_all, sign, h_ray, h_patch, hits.u0, hits.u1, hits.v0,
+                            hits.v1, np.ascontiguousarray(hits.normal, dtype=np.float64), d,
+                            group[inter_of], ask, tolerances.GRAZING_COS,
+                            tolerances.DEGENERATE_NORMAL_REL)
+        # (where the run meets a face across the ray, at an edge, Newton's root there is
+        # the run's end: the first or last root, if it lies within one result box of that
+        # end of the results' bracket; else the bracket's end)
+        pol = kept & done
+        G = g_first.shape[0]
+        first_root = np.full(G, np.inf)
+        last_root = np.full(G, -np.inf)
+        np.minimum.at(first_root, group[pol], it[pol])
+        np.maximum.at(last_root, group[pol], it[pol])
+        rg = group[inter_of]
+        box = np.zeros(G)
+        np.maximum.at(box, rg[rg >= 0], (hits.t_out - hits.t_in)[rg >= 0])
+        enter = np.where(last_root >= g_hi - box, last_root, g_hi)
+        leave = np.where(first_root <= g_lo + box, first_root, g_lo)
+        g_t = np.where(run & (net > 0), enter, np.where(run & (net < 0), leave, g_t))
     folded = _folded(sign, h_ray, h_patch,
                      np.ascontiguousarray(hits.normal, dtype=np.float64), d, group[inter_of],
                      g_first.shape[0])
@@ -1124,6 +1184,17 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
     return hits, cr, wound
 
 
+def _farthest_origin(o, lo, hi) -> float:
+    """The largest distance of a point of ``o (R, 3)`` from the box ``lo, hi (3,)``, in box
+    diagonals (0 inside it)."""
+    if o.shape[0] == 0:
+        return 0.0
+    diag = float(np.linalg.norm(hi - lo))
+    gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
+    far = float(np.sqrt((gap * gap).sum(axis=1)).max())
+    return far / diag if diag > 0.0 else (np.inf if far > 0.0 else 0.0)
+
+
 def spans(source, origins, directions, config: KernelConfig | None = None, *, bvh=None,
           threads=None, refine=True, origins_outside=None, repair=True,
           repair_config: KernelConfig | None = None) -> Spans:
@@ -1173,9 +1244,15 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
         raise ValueError(f"a coordinate is {big:.3g}: beyond "
                          f"{tolerances.SPANS_COORDINATE_MAX:.3g} (2**240) the crossings' "
                          f"normals and Newton steps overflow; scale the model")
+    _, lo, hi = patches.boxes   # each solid's control-point box
+    far = _farthest_origin(o, lo.min(axis=0), hi.max(axis=0))
+    if far > tolerances.SPANS_ORIGIN_DISTANCE_MAX_REL:
+        raise ValueError(f"a ray origin is {far:.3g} times the model's size from it: float64 "
+                         f"places such a ray near the model only to {far * 2.0 ** -53:.2g} of "
+                         f"its size; start the rays closer (within "
+                         f"{tolerances.SPANS_ORIGIN_DISTANCE_MAX_REL:.3g} sizes)")
     if bvh is None:
         bvh = build_bvh(patches.control_points)
-    _, lo, hi = patches.boxes   # each solid's control-point box
 
     def outside_fn(o_now):
         def f(ray, solid):

@@ -45,6 +45,14 @@ COORDINATE_RANGE_MAX = 2.0 ** 900
 #: through it no span and no inconsistent ray (a silent empty answer); 1e77 was still right.
 SPANS_COORDINATE_MAX = 2.0 ** 240
 
+#: Farthest a ray's origin may be from the model's control-point box, in box diagonals.
+#: float64 places a ray at distance L from its origin only to about L 2**-53, so from
+#: 2**40 diagonals away its crossings are known to 1.2e-4 of the model at best.  Measured
+#: before the check (session 14, a helper's hunt): from 1e9 diagonals spans were 5e-6 to
+#: 2e-5 mm off on a 14 mm sphere, from 2e13 its chord was 10-35% off, and from 5e14 there
+#: was no span at all, with no inconsistent ray (a silent empty answer).
+SPANS_ORIGIN_DISTANCE_MAX_REL = 2.0 ** 40
+
 #: Model sizes (box diagonal) and |coordinates| :func:`solidray.massprops.mass_properties`
 #: takes: its moments reach the fifth power of the size (inertia ~ V L^2), the
 #: parallel-axis shifts V |x|^2, and their error norms square those (L^10), so sizes in

@@ -110,6 +110,18 @@ def test_spans_refuse_coordinates_beyond_their_range():
         spans(bulged_cube() * 1e80, [[0.3e80, 0.4e80, -2e80]], [[0.01, 0.02, 1.0]])
 
 
+def test_spans_refuse_origins_too_far_for_float64():
+    """Regression (session 14, a helper's hunt): from 5e14 sizes away a ray lost its span
+    silently (from 2e13 its chord was 10-35% off).  Past 2**40 sizes it is refused; from
+    1e9 sizes the chord is still right to float64's placement of the ray."""
+    d = np.array([[0.3, 0.4, 1.0]]) / np.linalg.norm([0.3, 0.4, 1.0])
+    target = np.array([[0.5, 0.5, 0.5]])
+    ok = spans(cube(), target - 1e9 * np.sqrt(3) * d, d)
+    assert abs(ok.length.sum() - box_chord(target - 1e9 * np.sqrt(3) * d, d)[0]) < 1e-5
+    with pytest.raises(ValueError, match="times the model's size"):
+        spans(cube(), target - 1e13 * np.sqrt(3) * d, d)
+
+
 def test_cube_chords_exact_and_rotated():
     rng = np.random.default_rng(4)
     o, d = random_rays(rng, 5000, np.full(3, 0.5), 0.9)
@@ -170,6 +182,58 @@ def test_ray_lying_in_flat_face():
     # a ray in the boundary plane touches: no volume, never inconsistent
     assert len(s.inconsistent) == 0
     assert np.all(span_chord(s, 3) < 1e-6)
+
+
+def _step_of(tmp_path, name, shape):
+    import cadquery as cq
+    from solidray.cad_import import load_step
+    path = tmp_path / f"{name}.step"
+    cq.exporters.export(shape, str(path))
+    return load_step(path)
+
+
+def test_rays_partly_lying_in_a_face(tmp_path):
+    """Regression (session 14, a helper's hunt): a ray that runs inside, then along a face
+    (or along a face, then inside) had its exit or entry in the middle of the run, off by
+    2.5-5 mm.  Its spans are now the interior's, as a ray lying in a face from outside is
+    a touch.  L-shape: A = [0, 10]^3 and B = [0, 5] x [0, 10] x [10, 20]."""
+    import cadquery as cq
+    W = cq.Workplane
+    m = _step_of(tmp_path, "lshape", W().box(10, 10, 10, centered=False).union(
+        W().box(5, 10, 10, centered=False).translate((0, 0, 10))).val())
+    r2 = np.sqrt(2.0)
+    rays = [((-5, 5, 10), (1, 0, 0), (5, 10)),           # inside, then in A's top face
+            ((15, 5, 10), (-1, 0, 0), (10, 15)),         # in A's top face, then inside
+            ((5, 5, -5), (0, 0, 1), (5, 15)),            # inside A along x = 5, then in B's face
+            ((5, 5, 25), (0, 0, -1), (15, 25)),
+            ((-5, -5, 10), (1, 1, 0), (5 * r2, 10 * r2)),
+            ((7, 5, 10), (-1, 0, 0), (2, 7))]            # from A's top face, inward
+    s = spans(m, [r[0] for r in rays], [r[1] for r in rays])
+    assert len(s.inconsistent) == 0
+    for k, (_, _, (a, b)) in enumerate(rays):
+        sel = s.ray == k
+        assert sel.sum() == 1, k
+        assert abs(s.t_enter[sel][0] - a) < 1e-9 and abs(s.t_exit[sel][0] - b) < 1e-9, (
+            k, s.t_enter[sel], s.t_exit[sel])
+
+
+def test_rays_lying_in_a_face_from_outside_or_on_it(tmp_path):
+    """Regression (session 14): of 200 rays lying in a box's top face, cast from outside,
+    36 had a span over the whole face (Newton wandered along the run, off the patch, and
+    dropped it: the rays then entered and left through the side faces' edges) and the
+    rest a touch; a ray starting in a face and running along it had a span to 0.75 of the
+    face's edge.  Now all are touches, or empty at the origin."""
+    import cadquery as cq
+    m = _step_of(tmp_path, "box", cq.Workplane().box(10, 20, 30).val())   # top z = 15
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(0, 2 * np.pi, 200)
+    d = np.stack([np.cos(ang), np.sin(ang), 0 * ang], 1)
+    o = np.stack([rng.uniform(-3, 3, 200), rng.uniform(-3, 3, 200), np.full(200, 15.0)], 1)
+    far = spans(m, o - 60 * d, d)
+    assert len(far.inconsistent) == 0 and len(far) == 0
+    on = spans(m, np.array([[-5.0, 0, 0], [-5.0, 0, 0], [-5.0, -9.9, 0], [0.0, 0, 15.0]]),
+               np.array([[0, 1.0, 0], [0, 0, 1.0], [0, 1.0, 0], [0.6, 0.8, 0]]))
+    assert len(on.inconsistent) == 0 and np.all(on.length <= 1e-9), on.length
 
 
 def test_ray_tangent_to_bulge_and_grazing_edge():
