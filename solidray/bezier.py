@@ -67,15 +67,19 @@ def grid_derivatives(control_points, s, t):
 
 
 def _contract_v(bt, cp):
-    """(P, 4, b, 3): sum_j bt[b, j] cp[p, i, j, k], as matrix products."""
+    """(P, 4, b, 3): sum_j bt[b, j] cp[p, i, j, k], as one matrix product on the
+    C-ordered array: ``cp (P 4, 12) @ kron(bt^T, I_3) (12, 3 b)`` (a batch of small
+    products, or a transposed copy, costs several times more)."""
     P = cp.shape[0]
-    return np.matmul(bt, cp.reshape(P * 4, 4, 3)).reshape(P, 4, bt.shape[0], 3)
+    nb = bt.shape[0]
+    return (cp.reshape(P * 4, 12) @ np.kron(bt.T, np.eye(3))).reshape(P, 4, nb, 3)
 
 
 def _contract_u(bs, q):
-    """(P, a, b, 3): sum_i bs[a, i] q[p, i, b, k]."""
+    """(P, a, b, 3): sum_i bs[a, i] q[p, i, b, k], as ``q (P, 12 b) @ kron(bs^T, I_3b)``."""
     P, _, nb, _ = q.shape
-    return np.matmul(bs, q.reshape(P, 4, nb * 3)).reshape(P, bs.shape[0], nb, 3)
+    na = bs.shape[0]
+    return (q.reshape(P, 12 * nb) @ np.kron(bs.T, np.eye(3 * nb))).reshape(P, na, nb, 3)
 
 
 def _tensor(bs, bt, cp):

@@ -275,8 +275,30 @@ def _edge_on(unit, dA, has, group, n_groups, dirs, c0):
     return walls, grazing
 
 
-def edge_on_areas(control_points, directions, face=None) -> tuple[np.ndarray, np.ndarray,
-                                                                  float]:
+def _surface_samples(control_points, face=None, points=3):
+    """Unit normals ``(P, m, 3)`` at ``points`` x ``points`` Gauss points per patch (zero
+    where the normal vanishes), their areas ``(P, m)``, whether each has a normal, the
+    patches' face groups ``(P,)`` and their count, and the total area (see
+    :func:`edge_on_areas`)."""
+    cp = np.asarray(control_points, float)
+    P = cp.shape[0]
+    gx, gw = _gauss(points)
+    _, Su, Sv = grid_derivatives(cp, gx, gx)
+    n = np.cross(Su, Sv).reshape(P, points * points, 3)
+    ln = np.sqrt((n * n).sum(axis=-1))
+    dA = ln * np.outer(gw, gw).ravel()
+    has = ln > 0.0
+    unit = n / np.where(has, ln, 1.0)[..., None]
+    # Faces: a patch of face -1 is its own
+    f = np.full(P, -1, np.int64) if face is None else np.asarray(face, np.int64)
+    key = np.where(f >= 0, f, -1 - np.arange(P))
+    _, group = np.unique(key, return_inverse=True)
+    return (unit, dA, has, group.astype(np.int64).reshape(P), int(group.max()) + 1 if P else 0,
+            float(dA.sum()))
+
+
+def edge_on_areas(control_points, directions, face=None, samples=None
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
     """How much of a patch set's surface each direction sees edge-on.
 
     Parameters
@@ -287,6 +309,8 @@ def edge_on_areas(control_points, directions, face=None) -> tuple[np.ndarray, np
     face : (P,) int, optional
         Each patch's face (:class:`PatchSet`); -1, or no ``face``, makes a patch a face of
         its own.
+    samples : tuple, optional
+        :func:`_surface_samples` of these patches, if computed already.
 
     Returns
     -------
@@ -302,23 +326,12 @@ def edge_on_areas(control_points, directions, face=None) -> tuple[np.ndarray, np
     area : float
         The surface's area by the same rule (trimmed faces count their whole patches).
     """
-    cp = np.asarray(control_points, float)
-    P = cp.shape[0]
-    gx, gw = _gauss(3)
-    _, Su, Sv = grid_derivatives(cp, gx, gx)
-    n = np.cross(Su, Sv).reshape(P, 9, 3)
-    ln = np.linalg.norm(n, axis=-1)
-    dA = ln * np.outer(gw, gw).ravel()
-    unit = np.divide(n, ln[..., None], out=np.zeros_like(n), where=ln[..., None] > 0.0)
-    # Faces: a patch of face -1 is its own
-    f = np.full(P, -1, np.int64) if face is None else np.asarray(face, np.int64)
-    key = np.where(f >= 0, f, -1 - np.arange(P))
-    _, group = np.unique(key, return_inverse=True)
-    walls, grazing = _edge_on(unit, dA, ln > 0.0, group.astype(np.int64),
-                              int(group.max()) + 1 if P else 0,
+    unit, dA, has, group, n_groups, area = (_surface_samples(control_points, face)
+                                            if samples is None else samples)
+    walls, grazing = _edge_on(unit, dA, has, group, n_groups,
                               np.ascontiguousarray(directions, dtype=np.float64),
                               tolerances.MASSPROPS_EDGE_ON_COS)
-    return walls, grazing, float(dA.sum())
+    return walls, grazing, area
 
 
 def choose_direction(control_points, face=None) -> np.ndarray:
@@ -357,6 +370,14 @@ def choose_direction(control_points, face=None) -> np.ndarray:
         A unit direction (a copy).
     """
     cand = DIRECTION_CANDIDATES
+    # (DIRECTION alone first, on 2 x 2 points a patch: most solids keep it, and 3 x 3
+    # points for the 96 candidates cost ~200x as much; half the thresholds, for the
+    # coarser sampling)
+    walls, grazing, area = edge_on_areas(control_points, cand[:1],
+                                         samples=_surface_samples(control_points, face, 2))
+    if not (walls[0] > 0.5 * tolerances.MASSPROPS_EDGE_ON_WALLS * area
+            or grazing[0] > 0.5 * tolerances.MASSPROPS_EDGE_ON_GRAZING * area):
+        return DIRECTION.copy()
     walls, grazing, area = edge_on_areas(control_points, cand, face)
     gain = tolerances.MASSPROPS_EDGE_ON_GAIN
     if (walls[0] > tolerances.MASSPROPS_EDGE_ON_WALLS * area

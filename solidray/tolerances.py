@@ -289,23 +289,24 @@ MASSPROPS_SPLIT_GOAL = 0.85
 #: models/loft.step at 1e-5 cost 492k rays in 10.5 s along DIRECTION and 194k in 2.2 s
 #: along a direction that grazes 7x less of it.  So a surface point whose |n . d| is below
 #: MASSPROPS_EDGE_ON_COS (5 degrees) counts as edge-on, weighted by 1 - |n . d| / that
-#: (massprops.edge_on_areas: whole faces for walls, points for grazing), and a solid gets
-#: another of massprops.DIRECTION_CANDIDATES when, under DIRECTION, its walls exceed
-#: MASSPROPS_EDGE_ON_WALLS or its grazing MASSPROPS_EDGE_ON_GRAZING of its surface: the
-#: nearest direction whose walls are under that share, or the least grazing one if it
-#: grazes at most MASSPROPS_EDGE_ON_GAIN of DIRECTION's (massprops.choose_direction).  A silhouette's band alone differs less between directions, and
-#: turning away from it was no gain: a cylinder's 2.7x less grazing cost 1% fewer rays at
-#: 1e-5, box_with_holes' 2.6x less 22% more; a 100 x 60 x 40 box with a 10 mm hole and 2
-#: mm chamfers on its vertical edges (which DIRECTION sees 1.6 degrees off edge-on) 26%
-#: more along the least-grazing direction at 1e-4.  So walls send a solid to the nearest
-#: direction without them, and grazing alone must be large (loft: 11% of its surface, 30x
-#: less along the least-grazing candidate) and another direction must graze 10x less (a
-#: cylinder's band is sin(angle to its axis) narrower across it: 2.7x from DIRECTION in
-#: theory, 4.8x as sampled on a cylinder fitted coarsely, which then cast 2x fewer
-#: inconsistent rays at its rims).
+#: (massprops.edge_on_areas, 3 x 3 Gauss points a patch: whole faces for walls, points
+#: for grazing), and a solid gets another of massprops.DIRECTION_CANDIDATES when, under
+#: DIRECTION, its walls exceed MASSPROPS_EDGE_ON_WALLS or its grazing
+#: MASSPROPS_EDGE_ON_GRAZING of its surface: the nearest direction whose walls are under
+#: that share, or the least grazing one if it grazes at most MASSPROPS_EDGE_ON_GAIN of
+#: DIRECTION's.  A silhouette's band alone differs less between directions, and turning
+#: away from it was no gain: a cylinder's 2.7x less grazing cost 1% fewer rays at 1e-5,
+#: box_with_holes' 2.6x less 22% more; a 100 x 60 x 40 box with a 10 mm hole and 2 mm
+#: chamfers on its vertical edges (which DIRECTION sees 1.6 degrees off edge-on) 26% more
+#: along the least-grazing direction at 1e-4.  So walls send a solid to the nearest
+#: direction without them, and grazing alone must be large (loft: 11% of its surface;
+#: spheres 4.4%, cylinders 5-7%, which a look at the 96 candidates would cost 20-60 ms on
+#: the 27k-patch NURBS sphere) and another direction must graze 10x less (loft 30x; a
+#: cylinder's band is sin(angle to its axis) narrower across it, 2.7x from DIRECTION in
+#: theory, and 4.8x as sampled on a cylinder fitted coarsely).
 MASSPROPS_EDGE_ON_COS = 0.08715574274765817   # sin(5 degrees)
 MASSPROPS_EDGE_ON_WALLS = 1e-3
-MASSPROPS_EDGE_ON_GRAZING = 0.02
+MASSPROPS_EDGE_ON_GRAZING = 0.08
 MASSPROPS_EDGE_ON_GAIN = 0.1
 
 #: The projection rectangle is the control points' projection widened by this fraction of
