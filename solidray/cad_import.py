@@ -112,6 +112,21 @@ MAX_FLATTEN_SPLITS = 64
 #: A patch whose shorter side is under this fraction of the face's median shorter side
 #: (a sliver next to a knot) does not make its row or column split.
 FLATTEN_SLIVER_FRACTION = 0.25
+#: Work shape, not a tolerance: the row or column of patches next to a collapsed edge of
+#: a face's grid where the surface has no tangent plane (a cone's apex: the edge's unit
+#: tangents leave the point in more than a plane, by over APEX_SPREAD, the smallest over
+#: the largest singular value of their stack) is split, exactly, at 1 - 2**-k of its way
+#: toward the edge for k = 1 .. DEGENERATE_EDGE_LEVELS, so that the patches holding the
+#: point are 2**-DEGENERATE_EDGE_LEVELS of the row's width.  (A sphere's pole, smooth, is
+#: left: its rays were right, and its 162 columns would add 3240 patches to models/
+#: sphere.step, 3% of the NURBS sphere's time at 1e-6.)  A ray through or near the
+#: point meets the 2**D subpatches that hold it in each of them, overflows
+#: KernelConfig.max_results and is searched shallower, in boxes of the patch's size times
+#: 2**-(D - 4 n): measured before (session 14, a helper's hunt), a 10 mm cone's axis ray
+#: left it 9e-3 mm short of its apex, and rays 1.2e-3 of its height below the apex lost
+#: their span (both crossings in one box).
+DEGENERATE_EDGE_LEVELS = 10
+APEX_SPREAD = 1e-3
 #: Per-patch sample grid (s and t) of the fit's own error measurement; the corners are
 #: interpolated exactly, the 1/2 points sit on the peak of the Hermite error.
 FIT_SAMPLES = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
@@ -516,13 +531,15 @@ def _curve_sag(cp, axis):
     return worst
 
 
-def _split_pieces(c, k):
-    """The k pieces of Bezier nets ``c (4, ...)`` (the curve index first) at s = m / k,
-    by blossoming: piece [a, b] has control points ``B(a^(3 - j) b^j)``.  A piece's end
-    (b, b, b) and the next one's start are the same operations on the same float, so
-    they are bitwise equal; at s = 0 and 1 the net's own end points come out exactly
-    (a -0.0 may come out +0.0: equal in value, the same to the chip)."""
-    ts = np.linspace(0.0, 1.0, k + 1)
+def _split_pieces(c, k, ts=None):
+    """The k pieces of Bezier nets ``c (4, ...)`` (the curve index first) at s = m / k (or
+    at the breaks ``ts``, from 0 to 1), by blossoming: piece [a, b] has control points
+    ``B(a^(3 - j) b^j)``.  A piece's end (b, b, b) and the next one's start are the same
+    operations on the same float, so they are bitwise equal; at s = 0 and 1 the net's own
+    end points come out exactly (a -0.0 may come out +0.0: equal in value, the same to the
+    chip)."""
+    if ts is None:
+        ts = np.linspace(0.0, 1.0, k + 1)
     out = []
     for a, b in zip(ts[:-1], ts[1:]):
         q = np.empty_like(c)
@@ -533,6 +550,67 @@ def _split_pieces(c, k):
             q[j] = pts[0]
         out.append(q)
     return out
+
+
+def refine_degenerate_edges(cp, ug, vg, levels=DEGENERATE_EDGE_LEVELS):
+    """Split the row or column next to each collapsed edge of a face's patch grid that is an
+    apex geometrically toward it (:data:`DEGENERATE_EDGE_LEVELS`); returns ``(cp, ug,
+    vg)``, unchanged where no edge of the whole grid is one point, or it is a smooth pole,
+    or the split would pass :data:`MAX_PATCHES_PER_FACE`.
+
+    Parameters
+    ----------
+    cp : (nu, nv, 4, 4, 3) float
+    ug, vg : (nu + 1,), (nv + 1,) float
+    """
+    def one_point(edge):
+        pts = edge.reshape(-1, 3)
+        return bool(np.all(pts == pts[0]))
+
+    def apex(edge, nxt):
+        # a collapsed edge whose unit tangents (to the next control points) span 3D
+        v = (nxt - edge).reshape(-1, 3)
+        ln = np.linalg.norm(v, axis=1)
+        v = v[ln > 0.0] / ln[ln > 0.0, None]
+        if v.shape[0] < 3:
+            return False
+        sv = np.linalg.svd(v, compute_uv=False)
+        return bool(sv[2] > APEX_SPREAD * sv[0])
+
+    toward_one = np.concatenate([[0.0], 1.0 - 0.5 ** np.arange(1, levels + 1), [1.0]])
+    toward_zero = (1.0 - toward_one)[::-1]
+    for axis in (1, 0):   # rows (t, v) first, then columns (s, u)
+        n = cp.shape[axis]
+        first = cp[:, 0, :, 0] if axis == 1 else cp[0, :, 0, :]
+        first_next = cp[:, 0, :, 1] if axis == 1 else cp[0, :, 1, :]
+        last = cp[:, -1, :, 3] if axis == 1 else cp[-1, :, 3, :]
+        last_next = cp[:, -1, :, 2] if axis == 1 else cp[-1, :, 2, :]
+        which = [(n - 1, toward_one)] if one_point(last) and apex(last, last_next) else []
+        if one_point(first) and apex(first, first_next):
+            which.append((0, toward_zero))   # (the last first: its index stays valid)
+        for j, ts in which:
+            n_new = cp.shape[1 - axis] * (cp.shape[axis] + levels)
+            if n_new > MAX_PATCHES_PER_FACE:
+                continue
+            g = vg if axis == 1 else ug
+            # the row (column) j as nets with the split curve index first
+            if axis == 1:
+                net = np.moveaxis(cp[:, j], 2, 0)          # (4 t, nu, 4 s, 3)
+                pieces = [np.moveaxis(q, 0, 2) for q in _split_pieces(net, 0, ts)]
+                cp = np.concatenate([cp[:, :j], np.stack(pieces, axis=1), cp[:, j + 1:]],
+                                    axis=1)
+            else:
+                net = np.moveaxis(cp[j], 1, 0)             # (4 s, nv, 4 t, 3)
+                pieces = [np.moveaxis(q, 0, 1) for q in _split_pieces(net, 0, ts)]
+                cp = np.concatenate([cp[:j], np.stack(pieces), cp[j + 1:]])
+            nodes = g[j] + ts * (g[j + 1] - g[j])
+            nodes[-1] = g[j + 1]
+            g = np.concatenate([g[:j], nodes[:-1], g[j + 1:]])
+            if axis == 1:
+                vg = g
+            else:
+                ug = g
+    return np.ascontiguousarray(cp), ug, vg
 
 
 def flatten_grid(cp, ug, vg, rounds=4):
@@ -1107,6 +1185,8 @@ def face_patches(face, tol, snap=None):
     # seams and poles again: a split's convex combinations of a collapsed edge's equal
     # points can differ from them by rounding
     cp, ug, vg = flatten_grid(cp, ug, vg)
+    snap_patch_grid(cp, snap)
+    cp, ug, vg = refine_degenerate_edges(cp, ug, vg)
     snap_patch_grid(cp, snap)
     return dict(surface_type=typ, bounds=bounds, loops=loops, cp=cp, ug=ug, vg=vg,
                 fit_error=err, exact=exact, converged=converged, loop_gap=gap,

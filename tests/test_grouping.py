@@ -236,6 +236,29 @@ def test_rays_lying_in_a_face_from_outside_or_on_it(tmp_path):
     assert len(on.inconsistent) == 0 and np.all(on.length <= 1e-9), on.length
 
 
+def test_spans_at_a_cone_apex(tmp_path):
+    """Regression (session 14, a helper's hunt): near a cone's apex, where 2**D subpatches
+    of each patch hold the point, rays overflowed max_results and were searched shallower:
+    the axis ray of a 10 mm cone left it 9e-3 mm short of the apex, rays just below the
+    apex (chord up to 1.2e-3 of the height) lost their span, and a ray from the apex
+    entered 9.3e-3 mm late.  The patches next to the apex are now split toward it
+    (cad_import.refine_degenerate_edges): 1e-5 mm or better."""
+    import cadquery as cq
+    r, h = 5.0, 10.0
+    m = _step_of(tmp_path, "cone", cq.Solid.makeCone(r, 0.0, h))   # apex (0, 0, h)
+    axis = spans(m, [[0.0, 0.0, -h]], [[0.0, 0.0, 1.0]])
+    assert len(axis) == 1 and abs(axis.t_enter[0] - h) < 1e-9
+    assert abs(axis.t_exit[0] - 2 * h) < 2e-5, axis.t_exit
+    e = h * np.array([1.2e-3, 1e-3, 5e-4, 1e-4])
+    o = np.column_stack([np.full(4, -2 * r), np.zeros(4), h - e])
+    below = spans(m, o, np.tile([1.0, 0.0, 0.0], (4, 1)))
+    L = np.bincount(below.ray, weights=below.length, minlength=4)
+    np.testing.assert_allclose(L, 2 * r * e / h, atol=1e-5)
+    down = np.array([[0.0897, 0.0518, -0.9946]])
+    apex = spans(m, [[0.0, 0.0, h]], down)
+    assert len(apex) == 1 and apex.t_enter[0] < 2e-5
+
+
 def test_ray_tangent_to_bulge_and_grazing_edge():
     P = bulged_cube(0.3)
     # the top bulge's highest point is at (0.5, 0.5, 1 + 0.3 * 9/16)
