@@ -264,7 +264,7 @@ def test_box_with_walls_along_direction_converges():
     mp = mass_properties(P, 1e-4)
     t = mp.solids[0]
     assert t.converged and t.rays < 200_000, t.rays
-    assert not np.array_equal(t.direction, DIRECTION)
+    assert not np.allclose(t.direction, DIRECTION, rtol=0, atol=1e-3)
     assert np.array_equal(mp.direction, t.direction)
     assert mp.as_dict()["solids"][0]["direction"] == [float(x) for x in t.direction]
     err, est, rel = check_against(mp.total, V, c, I, float(np.linalg.norm([30, 20, 10])))
@@ -274,6 +274,27 @@ def test_box_with_walls_along_direction_converges():
     forced = mass_properties(P, 1e-4, max_rays=150_000, direction=2.0 * DIRECTION)
     assert np.allclose(forced.solids[0].direction, DIRECTION, rtol=0, atol=1e-15)
     assert not forced.solids[0].converged
+
+
+def test_solids_with_their_own_directions():
+    """Two solids, one with walls along DIRECTION: each is cast along its own direction,
+    and the document's direction, which they do not share, is null."""
+    from solids import cube
+    from solidray.patchset import PatchSet
+    P, V, c, I = _box_along(DIRECTION)
+    both = np.concatenate([P, cube(lo=(100.0, 0.0, 0.0), size=10.0)])
+    ps = PatchSet.from_patches(both, solid=np.repeat([0, 1], 6))
+    mp = mass_properties(ps, 1e-3)
+    a, b = mp.solids
+    # (the directions as the rays run, normalized: to the last bit)
+    assert np.allclose(b.direction, DIRECTION, rtol=0, atol=1e-15)
+    assert not np.allclose(a.direction, DIRECTION, rtol=0, atol=1e-3)
+    assert mp.direction is None and mp.total.direction is None
+    doc = mp.as_dict()
+    assert doc["direction"] is None and doc["total"]["direction"] is None
+    assert doc["solids"][1]["direction"] == [float(x) for x in b.direction]
+    assert abs(b.volume - 1000.0) <= b.error_estimate["volume"]
+    assert abs(a.volume - V) <= a.error_estimate["volume"]
 
 
 @pytest.mark.parametrize("bad", [(0, 0, 0), (1, 2), (1, np.nan, 0), (np.inf, 0, 1), "up",
