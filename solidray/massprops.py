@@ -118,9 +118,10 @@ from .grouping import REASONS as _REASONS, residual_floor
 from .kernel import KernelConfig
 from .patchset import PatchSet
 
-__all__ = ["DIRECTION", "EmptySolidError", "InconsistentSolidError", "MassProperties",
-           "SolidProperties", "mass_properties", "ray_frame", "integrate_rays",
-           "kernel_config", "repair_config", "moments_to_properties", "add_arguments", "run"]
+__all__ = ["DIRECTION", "DIRECTION_CANDIDATES", "EmptySolidError", "InconsistentSolidError",
+           "MassProperties", "SolidProperties", "mass_properties", "ray_frame",
+           "choose_direction", "edge_on_areas", "integrate_rays", "kernel_config",
+           "repair_config", "moments_to_properties", "add_arguments", "run"]
 
 #: The ray direction: (pi/10, e/10, 1) normalized.  Its components are irrational-ish and
 #: pairwise different, so it is not along an axis, an axis plane or a 45-degree diagonal.
