@@ -133,8 +133,11 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
             rec = []
             make = _mp._make_caster
 
+            frames = []
+
             def recording(*a, **kw):
                 cast = make(*a, **kw)
+                frames.append(a[0].frame)   # (the solid's own direction: choose_direction)
 
                 def run(ra, rb):
                     rec.append((ra.copy(), rb.copy()))
@@ -149,7 +152,7 @@ def depths(names, tol, max_rays, threads, shallow=(8, 10, 12, 14), full=21):
             a = np.concatenate([r[0] for r in rec])
             b = np.concatenate([r[1] for r in rec])
             sm = model.solid_model(k)
-            frame = _mp.ray_frame(sm.patches.control_points)
+            frame = _mp.ray_frame(sm.patches.control_points, frames[0].axes[2])
             one = _mp._Solid1(sm, sm.patches, frame,
                               build_bvh(sm.patches.control_points, direction=frame.axes[2]))
             t0 = time.perf_counter()

@@ -45,7 +45,8 @@ def grid_points(control_points, s, t):
     -------
     (P, a, b, 3) float
     """
-    return _tensor(bernstein(s)[0], bernstein(t)[0], control_points)
+    return np.einsum("ai,bj,pijk->pabk", bernstein(s)[0], bernstein(t)[0], control_points,
+                     optimize=True)
 
 
 def grid_derivatives(control_points, s, t):
@@ -57,34 +58,10 @@ def grid_derivatives(control_points, s, t):
     """
     bs, dbs = bernstein(s)
     bt, dbt = bernstein(t)
-    # (contract v first, once for the values and once for the v-derivatives, then u)
-    cp = np.asarray(control_points, dtype=np.float64)
-    qv = _contract_v(bt, cp)
-    S = _contract_u(bs, qv)
-    Ss = _contract_u(dbs, qv)
-    St = _contract_u(bs, _contract_v(dbt, cp))
+    S = np.einsum("ai,bj,pijk->pabk", bs, bt, control_points, optimize=True)
+    Ss = np.einsum("ai,bj,pijk->pabk", dbs, bt, control_points, optimize=True)
+    St = np.einsum("ai,bj,pijk->pabk", bs, dbt, control_points, optimize=True)
     return S, Ss, St
-
-
-def _contract_v(bt, cp):
-    """(P, 4, b, 3): sum_j bt[b, j] cp[p, i, j, k], as one matrix product on the
-    C-ordered array: ``cp (P 4, 12) @ kron(bt^T, I_3) (12, 3 b)`` (a batch of small
-    products, or a transposed copy, costs several times more)."""
-    P = cp.shape[0]
-    nb = bt.shape[0]
-    return (cp.reshape(P * 4, 12) @ np.kron(bt.T, np.eye(3))).reshape(P, 4, nb, 3)
-
-
-def _contract_u(bs, q):
-    """(P, a, b, 3): sum_i bs[a, i] q[p, i, b, k], as ``q (P, 12 b) @ kron(bs^T, I_3b)``."""
-    P, _, nb, _ = q.shape
-    na = bs.shape[0]
-    return (q.reshape(P, 12 * nb) @ np.kron(bs.T, np.eye(3 * nb))).reshape(P, na, nb, 3)
-
-
-def _tensor(bs, bt, cp):
-    """(P, a, b, 3): sum_ij bs[a, i] bt[b, j] cp[p, i, j, k]."""
-    return _contract_u(bs, _contract_v(bt, np.asarray(cp, dtype=np.float64)))
 
 
 @njit(cache=True, nogil=True)

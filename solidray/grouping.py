@@ -1187,12 +1187,12 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
 def _farthest_origin(o, lo, hi) -> float:
     """The largest distance of a point of ``o (R, 3)`` from the box ``lo, hi (3,)``, in box
     diagonals (0 inside it)."""
-    if o.shape[0] == 0:
-        return 0.0
-    diag = float(np.linalg.norm(hi - lo))
+    diag = float(np.linalg.norm(hi - lo)) if np.all(np.isfinite(lo)) else 0.0
+    if o.shape[0] == 0 or not diag > 0.0:
+        return 0.0      # (no patches, or all at one point: nothing to place a ray by)
     gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
     far = float(np.sqrt((gap * gap).sum(axis=1)).max())
-    return far / diag if diag > 0.0 else (np.inf if far > 0.0 else 0.0)
+    return far / diag
 
 
 def spans(source, origins, directions, config: KernelConfig | None = None, *, bvh=None,
@@ -1245,7 +1245,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
                          f"{tolerances.SPANS_COORDINATE_MAX:.3g} (2**240) the crossings' "
                          f"normals and Newton steps overflow; scale the model")
     _, lo, hi = patches.boxes   # each solid's control-point box
-    far = _farthest_origin(o, lo.min(axis=0), hi.max(axis=0))
+    far = (_farthest_origin(o, lo.min(axis=0), hi.max(axis=0)) if lo.shape[0] else 0.0)
     if far > tolerances.SPANS_ORIGIN_DISTANCE_MAX_REL:
         raise ValueError(f"a ray origin is {far:.3g} times the model's size from it: float64 "
                          f"places such a ray near the model only to {far * 2.0 ** -53:.2g} of "

@@ -130,7 +130,10 @@ DIRECTION = np.array([math.pi / 10.0, math.e / 10.0, 1.0]) / math.sqrt(
 
 #: The first axis of the projection plane is this vector minus its component along
 #: DIRECTION (normalized): also generic, so grid lines do not line up with projected edges.
+#: For a direction within 10 degrees of it (one given by the caller: DIRECTION_CANDIDATES
+#: keep away from it) the second is used.
 _AXIS_HINT = np.array([math.sqrt(2.0) - 1.0, 1.0, math.sqrt(3.0) - 1.0])
+_AXIS_HINT_2 = np.array([1.0, math.sqrt(5.0) - 2.0, -(math.sqrt(7.0) - 2.0)])
 
 #: Gauss-Legendre points per cell side (a cell casts GAUSS_POINTS**2 rays).
 GAUSS_POINTS = 3
@@ -198,7 +201,10 @@ def ray_frame(control_points, direction=DIRECTION) -> RayFrame:
     diag = tolerances.length_scale(pts)
     d = np.asarray(direction, float)
     d = d / np.linalg.norm(d)
-    e1 = _AXIS_HINT - (_AXIS_HINT @ d) * d
+    hint = _AXIS_HINT
+    if abs(hint @ d) > math.cos(math.radians(10.0)) * np.linalg.norm(hint):
+        hint = _AXIS_HINT_2
+    e1 = hint - (hint @ d) * d
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(d, e1)
     axes = np.array([e1, e2, d])
@@ -2629,7 +2635,8 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         ``progress(fraction_done, text)``.
     direction : (3,) float, optional
         The rays' direction for every solid (need not be unit length).  Default: per solid,
-        :func:`choose_direction` (DIRECTION unless a face of the solid holds it).
+        :func:`choose_direction` (DIRECTION unless the solid has faces along it or shows
+        it much of its surface edge-on).
 
     Returns
     -------
@@ -2959,7 +2966,7 @@ def add_arguments(parser) -> None:
                              "reported as not converged" % tolerances.MASSPROPS_MAX_RAYS)
     parser.add_argument("--direction", type=_direction_arg, default=None, metavar="X,Y,Z",
                         help="the rays' direction for every solid (default: per solid, "
-                             "a generic one that no face of the solid holds)")
+                             "a generic one that sees little of its surface edge-on)")
     parser.add_argument("--threads", type=int, default=None, help=argparse_suppress())
 
 

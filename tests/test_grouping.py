@@ -120,6 +120,8 @@ def test_spans_refuse_origins_too_far_for_float64():
     assert abs(ok.length.sum() - box_chord(target - 1e9 * np.sqrt(3) * d, d)[0]) < 1e-5
     with pytest.raises(ValueError, match="times the model's size"):
         spans(cube(), target - 1e13 * np.sqrt(3) * d, d)
+    # (no patches: nothing to measure the distance by, and no spans, as before the check)
+    assert len(spans(np.zeros((0, 4, 4, 3)), target - d, d)) == 0
 
 
 def test_cube_chords_exact_and_rotated():

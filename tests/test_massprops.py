@@ -289,7 +289,7 @@ def test_solids_with_their_own_directions():
     # (the directions as the rays run, normalized: to the last bit)
     assert np.allclose(b.direction, DIRECTION, rtol=0, atol=1e-15)
     assert not np.allclose(a.direction, DIRECTION, rtol=0, atol=1e-3)
-    assert mp.direction is None and mp.total.direction is None
+    assert mp.direction is None
     doc = mp.as_dict()
     assert doc["direction"] is None and doc["total"]["direction"] is None
     assert doc["solids"][1]["direction"] == [float(x) for x in b.direction]
@@ -303,6 +303,19 @@ def test_direction_argument_checked(bad):
     from solids import cube
     with pytest.raises(ValueError, match="direction"):
         mass_properties(cube(), 1e-2, direction=bad)
+
+
+def test_direction_along_the_projection_hint():
+    """A direction given along the hint ray_frame projects for its first axis (a review's
+    finding, session 14: the frame came out of rounding noise and the cube was refused as
+    inconsistent) gets the second hint: an orthonormal frame, and the right volume."""
+    from solids import cube
+    from solidray.massprops import _AXIS_HINT
+    for d in (_AXIS_HINT, _AXIS_HINT + 1e-9):
+        fr = ray_frame(cube(), d)
+        np.testing.assert_allclose(fr.axes @ fr.axes.T, np.eye(3), atol=1e-15)
+        mp = mass_properties(cube(), 1e-4, direction=d)
+        assert abs(mp.total.volume - 1.0) <= mp.total.error_estimate["volume"]
 
 
 def test_direction_argument_normalized():
