@@ -455,6 +455,18 @@ def _outward_normal(cp, p, sign, x, y, f0, f1, f2, degenerate_rel):
     return f0 * sign, f1 * sign, f2 * sign
 
 
+@njit(**_JIT, inline="always")
+def _result_cos(cp, sign, ray, patch, u0, u1, v0, v1, normal, d, i, degenerate_rel):
+    """``n . d`` of result i: its exact unit outward normal at its parameter box's centre
+    (:func:`_outward_normal`, the chip's ``normal`` where that vanishes) and its ray's
+    direction."""
+    p = patch[i]
+    r = ray[i]
+    n0, n1, n2 = _outward_normal(cp, p, sign[p], 0.5 * (u0[i] + u1[i]), 0.5 * (v0[i] + v1[i]),
+                                 normal[i, 0], normal[i, 1], normal[i, 2], degenerate_rel)
+    return _dot3(n0, n1, n2, d[r, 0], d[r, 1], d[r, 2])
+
+
 @njit(**_JIT)
 def _outward_normals(cp, index, sign, u, v, fallback, degenerate_rel):
     """Unit outward normals ``sign (Su x Sv)``; ``fallback`` where that vanishes.
@@ -834,12 +846,8 @@ def _classify(cp, sign, ray, patch, u0, u1, v0, v1, t_in, t_out, normal, d, cros
     """
     def side(i):
         # -sign(n . d) of result i, 0 where grazing
-        p = patch[i]
-        r = ray[i]
-        n0, n1, n2 = _outward_normal(cp, p, sign[p], 0.5 * (u0[i] + u1[i]),
-                                     0.5 * (v0[i] + v1[i]), normal[i, 0], normal[i, 1],
-                                     normal[i, 2], degenerate_rel)
-        cosd = _dot3(n0, n1, n2, d[r, 0], d[r, 1], d[r, 2])
+        cosd = _result_cos(cp, sign, ray, patch, u0, u1, v0, v1, normal, d, i,
+                           degenerate_rel)
         if cosd < -grazing_cos:
             return 1
         if cosd > grazing_cos:
@@ -907,12 +915,8 @@ def _grazing_runs(cp, sign, ray, patch, u0, u1, v0, v1, normal, d, crossing, ask
         g = crossing[i]
         if g < 0 or not ask[g] or out[g]:
             continue
-        p = patch[i]
-        r = ray[i]
-        n0, n1, n2 = _outward_normal(cp, p, sign[p], 0.5 * (u0[i] + u1[i]),
-                                     0.5 * (v0[i] + v1[i]), normal[i, 0], normal[i, 1],
-                                     normal[i, 2], degenerate_rel)
-        if abs(_dot3(n0, n1, n2, d[r, 0], d[r, 1], d[r, 2])) <= grazing_cos:
+        if abs(_result_cos(cp, sign, ray, patch, u0, u1, v0, v1, normal, d, i,
+                           degenerate_rel)) <= grazing_cos:
             out[g] = True
     return out
 
@@ -1185,11 +1189,14 @@ def _cast(patches, face_contains, band, o, d, cfg, bvh, threads, refine, outside
 
 
 def _farthest_origin(o, lo, hi) -> float:
-    """The largest distance of a point of ``o (R, 3)`` from the box ``lo, hi (3,)``, in box
-    diagonals (0 inside it)."""
-    diag = float(np.linalg.norm(hi - lo)) if np.all(np.isfinite(lo)) else 0.0
-    if o.shape[0] == 0 or not diag > 0.0:
-        return 0.0      # (no patches, or all at one point: nothing to place a ray by)
+    """The largest distance of a point of ``o (R, 3)`` from the box around the solids'
+    boxes ``lo, hi (S, 3)``, in its diagonals (0 inside it)."""
+    if o.shape[0] == 0 or lo.shape[0] == 0:
+        return 0.0      # (no patches: nothing to place a ray by)
+    lo, hi = lo.min(axis=0), hi.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    if not diag > 0.0:
+        return 0.0      # (all at one point: likewise)
     gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
     far = float(np.sqrt((gap * gap).sum(axis=1)).max())
     return far / diag
@@ -1245,7 +1252,7 @@ def spans(source, origins, directions, config: KernelConfig | None = None, *, bv
                          f"{tolerances.SPANS_COORDINATE_MAX:.3g} (2**240) the crossings' "
                          f"normals and Newton steps overflow; scale the model")
     _, lo, hi = patches.boxes   # each solid's control-point box
-    far = (_farthest_origin(o, lo.min(axis=0), hi.max(axis=0)) if lo.shape[0] else 0.0)
+    far = _farthest_origin(o, lo, hi)
     if far > tolerances.SPANS_ORIGIN_DISTANCE_MAX_REL:
         raise ValueError(f"a ray origin is {far:.3g} times the model's size from it: float64 "
                          f"places such a ray near the model only to {far * 2.0 ** -53:.2g} of "
