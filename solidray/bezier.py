@@ -10,7 +10,26 @@ import numpy as np
 from numba import njit
 
 __all__ = ["bernstein", "grid_points", "grid_derivatives", "patch_derivatives", "eval_patch_at",
-           "segment_matrix", "subpatch"]
+           "segment_matrix", "subpatch", "unit_direction"]
+
+
+def unit_direction(v, error=ValueError) -> np.ndarray:
+    """A direction given by a caller as a (3,) unit vector: finite, not all zero, else
+    ``error`` (a ValueError class) saying so.  Divided by its norm; where that overflows
+    or leaves the normal range ((1e308, 1e308, 1e308), 1e-320), scaled by its largest
+    component first."""
+    try:
+        d = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise error(f"direction must be 3 numbers, got {v!r}") from None
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.any(d != 0.0):
+        raise error(f"direction must be 3 finite numbers, not all zero, got {v!r}")
+    with np.errstate(over="ignore", under="ignore"):
+        n = np.linalg.norm(d)
+    if not (np.isfinite(n) and n >= np.finfo(np.float64).tiny):
+        d = d / np.max(np.abs(d))
+        n = np.linalg.norm(d)
+    return d / n
 
 
 def bernstein(s):

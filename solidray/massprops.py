@@ -110,7 +110,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit
 
-from .bezier import grid_derivatives
+from .bezier import grid_derivatives, unit_direction
 
 from . import tolerances
 from .allhits import _n_threads, build_bvh, check_patches
@@ -402,17 +402,8 @@ def choose_direction(control_points, face=None) -> np.ndarray:
 
 
 def _check_direction(direction):
-    """None, or a finite non-zero (3,) vector, normalized."""
-    if direction is None:
-        return None
-    try:
-        d = np.asarray(direction, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"direction must be 3 numbers, got {direction!r}") from None
-    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.any(d != 0.0):
-        raise ValueError(f"direction must be 3 finite numbers, not all zero, got {direction!r}")
-    d = d / np.max(np.abs(d))      # (so that neither 1e308 nor 1e-320 over- or underflows)
-    return d / np.linalg.norm(d)
+    """None, or a finite non-zero (3,) vector, normalized (:func:`unit_direction`)."""
+    return None if direction is None else unit_direction(direction)
 
 
 def kernel_config(tolerance: float, bits: int = 24, max_depth: int | None = None,

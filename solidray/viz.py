@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bezier import grid_derivatives, subpatch
+from .bezier import grid_derivatives, subpatch, unit_direction
 from .bezier import subpatch as subpatch_control_points  # public name of the viewer's API
 
 __all__ = ["COLORS", "DEFAULT_RAYS", "RAY_DIRECTION", "View", "VizError", "choose_rays",
@@ -341,10 +341,8 @@ def _bounds(cp):
 def _frame(direction):
     """Ray direction d, camera direction c (towards the viewer), and the ray offsets'
     axes: w across the rays on the screen, n towards the viewer (both perpendicular to d)."""
-    v = np.asarray(direction, dtype=np.float64)
-    if v.shape != (3,) or not np.isfinite(v).all() or not np.any(v != 0.0):
-        raise VizError(f"direction must be a finite, non-zero 3-vector, got {direction!r}")
-    d = v / np.linalg.norm(v)
+    # (scaled first: a (1e308, 1e308, 1e308) direction overflowed its norm into NaN rays)
+    d = unit_direction(direction, VizError)
     up = np.array([0.0, 0.0, 1.0])
     side = np.cross(d, up)
     if np.linalg.norm(side) < 1e-6:

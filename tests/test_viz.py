@@ -151,6 +151,11 @@ def test_bad_geometry_input_is_refused():
     for d in ([0.0, 0.0, 0.0], [np.nan, 0.0, 1.0], [1.0, 0.0]):
         with pytest.raises(viz.VizError, match="direction"):
             viz.choose_rays(cp, 5, direction=d)
+    # (session 14's reread: a direction whose norm overflows gave NaN rays too)
+    huge = viz.choose_rays(cp, 5, direction=[1e308, 1e308, 1e308])
+    same = viz.choose_rays(cp, 5, direction=[1.0, 1.0, 1.0])
+    np.testing.assert_allclose(huge[1], same[1], atol=1e-15)
+    assert np.isfinite(huge[0]).all()
 
 
 def test_rays_cross_the_model_from_outside():
