@@ -287,7 +287,9 @@ MASSPROPS_SPLIT_GOAL = 0.85
 #: 10 box at 1e-4 whose four faces are 0.05, 0.2, 1 and 3 degrees off the rays cost 866k,
 #: 525k, 208k and 117k rays, where a direction that no face holds costs 54k;
 #: models/loft.step at 1e-5 cost 492k rays in 10.5 s along DIRECTION and 194k in 2.2 s
-#: along a direction that grazes 7x less of it.  So a surface point whose |n . d| is below
+#: along a direction that grazes 7x less of it (the boxes were scratch files; `solidray
+#: massprops models/loft.step --tolerance 1e-5 --direction X,Y,Z` gives the loft's rays
+#: along any direction, the seconds were measured while other jobs ran).  So a surface point whose |n . d| is below
 #: MASSPROPS_EDGE_ON_COS (5 degrees) counts as edge-on, weighted by 1 - |n . d| / that
 #: (massprops.edge_on_areas, 3 x 3 Gauss points a patch: whole faces for walls, points
 #: for grazing), and a solid gets another of massprops.DIRECTION_CANDIDATES when, under
