@@ -668,6 +668,83 @@ def _fit_linear(x, y, v, sel, det_min):
 
 
 @njit(cache=True, nogil=True)
+def _fit_poly(x, y, v, sel, degree, pivot_min):
+    """Least-squares polynomial of total degree 2 or 3 (:func:`_poly`'s monomials)
+    ``v ~ p(x, y)`` over the rows where ``sel`` is true, in cell coordinates [-1, 1].
+
+    Returns ((10,) coefficients, ok).  ok is False when fewer than twice as many rows as
+    coefficients are selected, or when the normal matrix, scaled to a unit diagonal, has
+    a Cholesky pivot below ``pivot_min`` (the rows do not pin some direction of the
+    polynomial down: a thin strip of rays).
+    """
+    nco = 6 if degree == 2 else 10
+    c = np.zeros(10)
+    m = np.zeros((10, 10))
+    r = np.zeros(10)
+    ph = np.zeros(10)
+    n = 0
+    for i in range(x.shape[0]):
+        if not sel[i]:
+            continue
+        n += 1
+        p1, p2 = x[i], y[i]
+        ph[0] = 1.0
+        ph[1] = p1
+        ph[2] = p2
+        ph[3] = p1 * p1
+        ph[4] = p1 * p2
+        ph[5] = p2 * p2
+        ph[6] = p1 * p1 * p1
+        ph[7] = p1 * p1 * p2
+        ph[8] = p1 * p2 * p2
+        ph[9] = p2 * p2 * p2
+        for a in range(nco):
+            r[a] += ph[a] * v[i]
+            for b in range(a, nco):
+                m[a, b] += ph[a] * ph[b]
+    if n < 2 * nco:
+        return c, False
+    # Scale to a unit diagonal, then Cholesky (upper, in place)
+    sc = np.zeros(10)
+    for a in range(nco):
+        if m[a, a] <= 0.0:
+            return c, False
+        sc[a] = 1.0 / math.sqrt(m[a, a])
+    for a in range(nco):
+        r[a] *= sc[a]
+        for b in range(a, nco):
+            m[a, b] *= sc[a] * sc[b]
+    for a in range(nco):
+        d = m[a, a]
+        for k in range(a):
+            d -= m[k, a] * m[k, a]
+        if d < pivot_min:
+            return c, False
+        d = math.sqrt(d)
+        m[a, a] = d
+        for b in range(a + 1, nco):
+            e = m[a, b]
+            for k in range(a):
+                e -= m[k, a] * m[k, b]
+            m[a, b] = e / d
+    # Solve R^T z = r, then R c = z
+    z = np.zeros(10)
+    for a in range(nco):
+        e = r[a]
+        for k in range(a):
+            e -= m[k, a] * z[k]
+        z[a] = e / m[a, a]
+    for a in range(nco - 1, -1, -1):
+        e = z[a]
+        for k in range(a + 1, nco):
+            e -= m[a, k] * c[k]
+        c[a] = e / m[a, a]
+    for a in range(nco):
+        c[a] *= sc[a]
+    return c, True
+
+
+@njit(cache=True, nogil=True)
 def _rows_add(out, w, a, b, g0, g1, g2):
     """out (10,) += w * the ten moment integrands of ray sums (g0, g1, g2) at (a, b)."""
     out[0] += w * g0
@@ -682,35 +759,45 @@ def _rows_add(out, w, a, b, g0, g1, g2):
     out[9] += w * b * g1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _poly(cq, x, y):
+    """The cubic ``cq (10,)`` at (x, y), monomials in the order 1, x, y, x^2, xy, y^2,
+    x^3, x^2 y, x y^2, y^3 (a plane has zeros past the third)."""
+    return (cq[0] + x * (cq[1] + x * (cq[3] + x * cq[6]) + y * (cq[4] + x * cq[7]))
+            + y * (cq[2] + y * (cq[5] + y * cq[9] + x * cq[8])))
+
+
 @njit(cache=True, nogil=True)
-def _model_value(kind, l, c, a, b):
-    """(phi, g0, g1, g2): the singular model at (a, b): g_k = phi c_k(a, b), phi = [L > 0]
-    (kind 1, a kink) or sqrt(L_+) (kind 2, a fold), L = l0 + l1 a + l2 b."""
+def _model_value(kind, l, c, nrm, a, b):
+    """(phi, g0, g1, g2): the singular model at (a, b): g_k = phi c_k(x, y), phi = [L > 0]
+    (kind 1, a kink) or sqrt(L_+) (kind 2, a fold), L = l0 + l1 a + l2 b; ``c (3, 10)``
+    cubics (:func:`_poly`) in the cell coordinates x = (a - nrm[0]) / nrm[2],
+    y = (b - nrm[1]) / nrm[3]."""
     L = l[0] + l[1] * a + l[2] * b
     if L <= 0.0:
         return 0.0, 0.0, 0.0, 0.0
     phi = 1.0 if kind == 1 else math.sqrt(L)
-    return (phi, phi * (c[0, 0] + c[0, 1] * a + c[0, 2] * b),
-            phi * (c[1, 0] + c[1, 1] * a + c[1, 2] * b),
-            phi * (c[2, 0] + c[2, 1] * a + c[2, 2] * b))
+    x = (a - nrm[0]) / nrm[2]
+    y = (b - nrm[1]) / nrm[3]
+    return phi, phi * _poly(c[0], x, y), phi * _poly(c[1], x, y), phi * _poly(c[2], x, y)
 
 
 @njit(cache=True, nogil=True)
-def _model_point(out, w, x, y, swap, c):
-    """Add one quadrature point of weight w of a cell model's plane fits ``c`` (3, 3) to
-    ``out`` (:func:`_rows_add`); (x, y) are swapped into (a, b) when ``swap``."""
+def _model_point(out, w, x, y, swap, c, nrm):
+    """Add one quadrature point of weight w of a cell model's fits ``c`` (3, 10) (cell
+    coordinates ``nrm``, as :func:`_model_value`) to ``out`` (:func:`_rows_add`); (x, y)
+    are swapped into (a, b) when ``swap``."""
     if swap:
         a, b = y, x
     else:
         a, b = x, y
-    g0 = c[0, 0] + c[0, 1] * a + c[0, 2] * b
-    g1 = c[1, 0] + c[1, 1] * a + c[1, 2] * b
-    g2 = c[2, 0] + c[2, 1] * a + c[2, 2] * b
-    _rows_add(out, w, a, b, g0, g1, g2)
+    u = (a - nrm[0]) / nrm[2]
+    v = (b - nrm[1]) / nrm[3]
+    _rows_add(out, w, a, b, _poly(c[0], u, v), _poly(c[1], u, v), _poly(c[2], u, v))
 
 
 @njit(cache=True, nogil=True)
-def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
+def _model_integral(kind, l, c, nrm, a0, a1, b0, b1, gx, gw, out):
     """out (10,) += the ten moments of the singular model over [a0, a1] x [b0, b1].
 
     The inner integral runs along the axis with the larger |dL/d.|: a Gauss rule on the
@@ -774,7 +861,7 @@ def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
                 if kind == 1:
                     for ji in range(ng):
                         x = xs + (xe - xs) * gx[ji]
-                        _model_point(out, wy * gw[ji] * (xe - xs), x, y, swap, c)
+                        _model_point(out, wy * gw[ji] * (xe - xs), x, y, swap, c, nrm)
                 else:
                     us = math.sqrt(max(Ly + lx * xs, 0.0))
                     ue = math.sqrt(max(Ly + lx * xe, 0.0))
@@ -782,7 +869,7 @@ def _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out):
                         u = us + (ue - us) * gx[ji]
                         x = (u * u - Ly) / lx
                         _model_point(out, wy * gw[ji] * (ue - us) * 2.0 * u * u / lx, x, y,
-                                     swap, c)
+                                     swap, c, nrm)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -844,7 +931,8 @@ def _fit_planes(x, y, T, k, sel, det_min):
 
 
 @njit(cache=True, nogil=True)
-def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min):
+def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min,
+                          pivot_min):
     """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
 
     A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
@@ -882,6 +970,9 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         Gauss-Legendre nodes and weights on [0, 1] for integrating the model.
     det_min : float
         Fits with a thinner spread of rays are refused (see :func:`_fit_linear`).
+    pivot_min : float
+        A kink's quadratic and cubic fits of T1 and T2 with a thinner spread of rays fall
+        back to a lower degree (see :func:`_fit_poly`).
 
     Returns
     -------
@@ -950,14 +1041,31 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             continue
         resid = np.zeros(r)
         ln = np.zeros(3)    # L in normalized coordinates
-        cn = np.zeros((3, 3))
+        cn = np.zeros((3, 10))
         if ksel == 1:
             cA, ok = _fit_planes(x, y, T, k, inA, det_min)
             if not ok:
                 continue
             for q in range(3):
-                cn[q] = cB[q] - cA[q]
-            ln[:] = cn[0]
+                cn[q, :3] = cB[q] - cA[q]
+            ln[:] = cn[0, :3]
+            # T1 and T2 are quadratic and cubic in (a, b) across plane faces (T0 linear):
+            # each side's plane fit leaves a kink of its curvature at the line, which the
+            # rules then see.  Fit them to that degree where each group's rays pin it down
+            # (else one degree less, else the plane); the line stays T0's
+            for q in (1, 2):
+                for grp in range(2):
+                    inG = inA if grp == 0 else inB
+                    for deg in range(q + 1, 1, -1):
+                        pg, okg = _fit_poly(x, y, T[k, :, q], inG, deg, pivot_min)
+                        if okg:
+                            if grp == 0:
+                                cn[q, :3] += cA[q]
+                                cn[q] -= pg
+                            else:
+                                cn[q, :3] -= cB[q]
+                                cn[q] += pg
+                            break
             # residuals of the fits that place the line
             for i in range(r):
                 if inA[i]:
@@ -992,8 +1100,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             if not (ok0 and ok1 and ok2):
                 continue
             cn[0, 0] = sg
-            cn[1] = cn1
-            cn[2] = cn2
+            cn[1, :3] = cn1
+            cn[2, :3] = cn2
             # residuals of the plane in l^2 (plus B's fit's residual carried into l:
             # |2 l| d)
             rbb = 0.0
@@ -1040,26 +1148,23 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         l[1] = ln[1] / ha
         l[2] = ln[2] / hb
         l[0] = ln[0] - l[1] * ac - l[2] * bc
-        c = np.empty((3, 3))
-        for q in range(3):
-            c[q, 1] = cn[q, 1] / ha
-            c[q, 2] = cn[q, 2] / hb
-            c[q, 0] = cn[q, 0] - c[q, 1] * ac - c[q, 2] * bc
+        nrm = np.array([ac, bc, ha, hb])
+        c = cn
         exact = np.zeros(10)
-        _model_integral(ksel, l, c, a0, a1, b0, b1, gx, gw, exact)
+        _model_integral(ksel, l, c, nrm, a0, a1, b0, b1, gx, gw, exact)
         # where L = 0 lies is known to the fit's residual: no ray sits in that band, so
         # no rule sees it; its effect is charged as the model's change when shifted
         for sh in (-1.0, 1.0):
             ls = l.copy()
             ls[0] += sh * rho
             alt = np.zeros(10)
-            _model_integral(ksel, ls, c, a0, a1, b0, b1, gx, gw, alt)
+            _model_integral(ksel, ls, c, nrm, a0, a1, b0, b1, gx, gw, alt)
             for q in range(10):
                 unc[k, q] = max(unc[k, q], abs(alt[q] - exact[q]))
         own = exact.copy()
         kids = exact.copy()
         for i in range(r):
-            phi, g0, g1, g2 = _model_value(ksel, l, c, ra[k, i], rb[k, i])
+            phi, g0, g1, g2 = _model_value(ksel, l, c, nrm, ra[k, i], rb[k, i])
             if phi == 0.0:
                 continue
             if i < n_parent:
@@ -2190,7 +2295,8 @@ def _correct(ray_l, sigf, Tf, cells, kids, gx, gw):
     return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
                                  nc.astype(np.int64, copy=False),
                                  fs.astype(np.int64, copy=False), w, rect, npar, gx, gw,
-                                 tolerances.MASSPROPS_MODEL_DET_MIN)
+                                 tolerances.MASSPROPS_MODEL_DET_MIN,
+                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN)
 
 
 def _budget_ratio(Q, dm, frame: RayFrame, scale, tolerance, volume_only) -> float:

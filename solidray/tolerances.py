@@ -469,6 +469,18 @@ MASSPROPS_MODEL_GAUSS = 8
 #: ~0.1; rays on one row or column give 0.
 MASSPROPS_MODEL_DET_MIN = 1e-4
 
+#: A kink model's quadratic (T1) and cubic (T2) fit of one side's rays falls back to one
+#: degree less, then to the plane, when the rays do not pin it down: a Cholesky pivot of
+#: its normal matrix, scaled to a unit diagonal, below this.  On a cell's 45 rays (its own
+#: 3 x 3 Gauss points and its children's): all of them 0.44 (quadratic) and 0.099
+#: (cubic); the half x > 0, 21 rays, 0.018 and 2.6e-4; the third x > 0.3, 15 rays,
+#: 4.3e-4 (quadratic; the cubic is singular: 3 columns); a corner x + y > 0.8, 7 rays,
+#: too few for either.  The rays are exact to Newton's residual, so a pivot of 1e-4
+#: (coefficients at most ~100x the data's noise) costs nothing; at 1e-3 a half-cell's T2
+#: got only a quadratic, and ``python bench/massprops.py`` (session 15) cast 174,582
+#: rays for shelled_box at 1e-4 against 221,084 at 1e-3 (est/err 6.2 and 5.5).
+MASSPROPS_MODEL_PIVOT_MIN = 1e-4
+
 #: Crossings per ray kept for the kink/fold models' face comparison (a work limit, not a
 #: tolerance): a cell with a ray that crosses more faces is left to subdivision.
 MASSPROPS_MODEL_MAX_CROSSINGS = 16

@@ -169,13 +169,17 @@ def test_quadrature_sphere_fine(singular):
 
 @pytest.mark.parametrize("kind", [1, 2])
 def test_model_integral_against_brute_force(kind):
-    from solidray.massprops import _gauss, _model_integral, _model_value
+    from solidray.massprops import _gauss, _model_integral, _model_value, _poly
     l = np.array([0.3, 0.9, -0.55])          # L = 0.3 + 0.9 a - 0.55 b
-    c = np.array([[1.0, 0.2, -0.1], [0.5, -0.3, 0.7], [2.0, 0.1, 0.4]])
+    # cubics in the cell coordinates x = (a - 0.1) / 0.6, y = (b + 0.2) / 0.5
+    c = np.array([[1.0, 0.2, -0.1, 0.3, -0.2, 0.1, 0.05, -0.1, 0.2, 0.15],
+                  [0.5, -0.3, 0.7, -0.1, 0.4, 0.2, 0.1, 0.0, -0.3, 0.1],
+                  [2.0, 0.1, 0.4, 0.2, 0.1, -0.3, -0.2, 0.1, 0.05, 0.3]])
+    nrm = np.array([0.1, -0.2, 0.6, 0.5])
     a0, a1, b0, b1 = -0.7, 0.4, -0.2, 0.9
     gx, gw = _gauss(8)
     out = np.zeros(10)
-    _model_integral(kind, l, c, a0, a1, b0, b1, gx, gw, out)
+    _model_integral(kind, l, c, nrm, a0, a1, b0, b1, gx, gw, out)
     # brute force: midpoint rule on a fine grid (the line cuts it: ~1e-6 relative)
     m = 2000
     a = a0 + (np.arange(m) + 0.5) / m * (a1 - a0)
@@ -183,13 +187,110 @@ def test_model_integral_against_brute_force(kind):
     A, B = np.meshgrid(a, b, indexing="ij")
     L = l[0] + l[1] * A + l[2] * B
     phi = np.where(L > 0, 1.0 if kind == 1 else np.sqrt(np.maximum(L, 0)), 0.0)
-    g = [phi * (c[k, 0] + c[k, 1] * A + c[k, 2] * B) for k in range(3)]
+    X, Y = (A - nrm[0]) / nrm[2], (B - nrm[1]) / nrm[3]
+    mono = [np.ones_like(X), X, Y, X * X, X * Y, Y * Y, X ** 3, X * X * Y, X * Y * Y, Y ** 3]
+    g = [phi * sum(c[k, j] * mono[j] for j in range(10)) for k in range(3)]
     rows = [g[0], A * g[0], B * g[0], g[1], A * A * g[0], B * B * g[0], g[2], A * B * g[0],
             A * g[1], B * g[1]]
     da = (a1 - a0) * (b1 - b0) / m / m
     ref = np.array([x.sum() * da for x in rows])
     assert np.allclose(out, ref, rtol=2e-5, atol=2e-6)
-    assert _model_value(kind, l, c, 0.0, 0.0)[0] == (1.0 if kind == 1 else math.sqrt(0.3))
+    assert _model_value(kind, l, c, nrm, 0.0, 0.0)[0] == (1.0 if kind == 1 else math.sqrt(0.3))
+    assert _poly(c[1], 0.3, -0.4) == pytest.approx(sum(c[1, j] * v for j, v in enumerate(
+        [1, 0.3, -0.4, 0.09, -0.12, 0.16, 0.027, -0.036, 0.048, -0.064])), rel=1e-14)
+
+
+def test_fit_poly_recovers_cubics_and_refuses_thin_strips():
+    from solidray.massprops import _fit_poly, _poly
+    rng = np.random.default_rng(7)
+    x, y = rng.uniform(-1, 1, 45), rng.uniform(-1, 1, 45)
+    c = rng.normal(size=10)
+    v = np.array([_poly(c, a, b) for a, b in zip(x, y)])
+    pivot = tolerances.MASSPROPS_MODEL_PIVOT_MIN
+    got, ok = _fit_poly(x, y, v, np.ones(45, bool), 3, pivot)
+    assert ok and np.allclose(got, c, rtol=0, atol=1e-10)
+    c2 = c.copy()
+    c2[6:] = 0.0
+    v2 = np.array([_poly(c2, a, b) for a, b in zip(x, y)])
+    got, ok = _fit_poly(x, y, v2, x > 0, 2, pivot)   # a half: 6 coefficients
+    assert ok and np.allclose(got, c2, rtol=0, atol=1e-10)
+    # too few rays, and rays on one column (x^2 not pinned down), are refused
+    assert not _fit_poly(x, y, v, x > 0.8, 3, pivot)[1]
+    col = np.full(45, 0.5)
+    assert not _fit_poly(col, y, v, np.ones(45, bool), 2, pivot)[1]
+
+
+def test_kink_model_of_plane_faces_is_exact_for_every_moment():
+    """One projected edge between two plane faces: the chord is linear on either side, so
+    T1 and T2 are quadratic and cubic there.  With the kink model's fits to those degrees
+    the cell's own rule and its children's agree with the exact moments for all ten to
+    rounding (2e-15 here; each side holds about half of the 45 rays); with plane fits (what
+    the model had before session 15) the second moments' remainder kink stays: 6e-4 and
+    4e-5 of them for the cell's own rule and its children's."""
+    from solidray.massprops import _gauss, _singular_corrections
+    gx3, gw3 = _gauss(3)
+    a0, a1, b0, b1 = 0.1, 0.5, 0.2, 0.6
+    p1 = (1.0, 0.3, 0.2)        # exit through face 1: t = 1 + 0.3 a + 0.2 b
+    p2 = (1.26, -0.4, 0.1)      # ... or face 2; the edge is a = (0.26 - 0.1 b) / 0.7
+
+    def rule(r):
+        ra, rb, w = [], [], []
+        for (s0, s1, t0, t1) in r:
+            for i in range(3):
+                for j in range(3):
+                    ra.append(s0 + (s1 - s0) * gx3[i])
+                    rb.append(t0 + (t1 - t0) * gx3[j])
+                    w.append((s1 - s0) * (t1 - t0) * gw3[i] * gw3[j])
+        return ra, rb, w
+
+    am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    kids = [(a0, am, b0, bm), (a0, am, bm, b1), (am, a1, b0, bm), (am, a1, bm, b1)]
+    ra, rb, w = (np.array(v) for v in zip(*[rule([r]) for r in [(a0, a1, b0, b1)] + kids]))
+    ra, rb, w = (np.concatenate(v) for v in (ra, rb, w))
+    e1 = p1[0] + p1[1] * ra + p1[2] * rb
+    e2 = p2[0] + p2[1] * ra + p2[2] * rb
+    te = np.minimum(e1, e2)     # entry at t = 0, exit at the nearer plane
+    T = np.stack([te, te ** 2 / 2, te ** 3 / 3], axis=1)
+    first = e1 <= e2
+    sig = np.where(first, 10, 20)
+    faces = np.full((45, 16), -1)
+    faces[:, 0] = 0
+    faces[:, 1] = np.where(first, 1, 2)
+
+    def rows(a, b, T):
+        return np.stack([T[:, 0], a * T[:, 0], b * T[:, 0], T[:, 1], a * a * T[:, 0],
+                         b * b * T[:, 0], T[:, 2], a * b * T[:, 0], a * T[:, 1],
+                         b * T[:, 1]], axis=1)
+
+    # exact: per b, Gauss on both sides of the edge (polynomial pieces)
+    gx, gw = _gauss(12)
+    exact = np.zeros(10)
+    for bj, wj in zip(b0 + (b1 - b0) * gx, (b1 - b0) * gw):
+        ae = (0.26 - 0.1 * bj) / 0.7
+        for s, e in ((a0, ae), (ae, a1)):
+            a = s + (e - s) * gx
+            b = np.full_like(a, bj)
+            t = np.minimum(p1[0] + p1[1] * a + p1[2] * b, p2[0] + p2[1] * a + p2[2] * b)
+            Te = np.stack([t, t ** 2 / 2, t ** 3 / 3], axis=1)
+            exact += wj * ((e - s) * gw) @ rows(a, b, Te)
+    base = w[:, None] * rows(ra, rb, T)
+
+    def errors(pivot_min):
+        co, ck, unc, kind = _singular_corrections(
+            ra[None], rb[None], T[None], sig[None].astype(np.int64),
+            np.full((1, 45), 2, np.int64), faces[None].astype(np.int64), w[None],
+            np.array([[a0, a1, b0, b1]]), 9, *_gauss(8), tolerances.MASSPROPS_MODEL_DET_MIN,
+            pivot_min)
+        assert kind[0] == 1
+        own = base[:9].sum(axis=0) + co[0]
+        kid = base[9:].sum(axis=0) + ck[0]
+        return (np.abs(own - exact) / np.abs(exact)).max(), (
+            np.abs(kid - exact) / np.abs(exact)).max()
+
+    own, kid = errors(tolerances.MASSPROPS_MODEL_PIVOT_MIN)
+    assert own < 1e-12 and kid < 1e-12
+    own, kid = errors(np.inf)      # plane fits only
+    assert own > 1e-4 and kid > 1e-5
 
 
 def test_direction_is_generic():
