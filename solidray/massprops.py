@@ -34,8 +34,10 @@ any inconsistent ray in it.
 structure groups (signatures: the faces crossed, in order, and how) is split into a
 smooth part and one singular part ``g`` fitted to its 45 rays: a kink (the groups cross
 the same number of faces, or one has an extra pair of different faces) is the difference
-of the two groups' plane models of the ray sums switched on across the line where they
-meet; a fold (one group has an extra pair of crossings of *one* face, which merge at the
+of the two groups' models of the ray sums switched on across the line where they meet
+(T0 planes, whose difference places the line; T1 and T2, quadratic and cubic across plane
+faces, fitted to those degrees where each group's rays pin them down: :func:`_fit_poly`);
+a fold (one group has an extra pair of crossings of *one* face, which merge at the
 silhouette) is ``sqrt(L_+)`` times plane models, with ``L`` a plane model of the pair's
 squared length (smooth across the fold).  ``g`` is integrated exactly over the cell
 (:func:`_model_integral`), the rules integrate only ``f - g``: the value is
