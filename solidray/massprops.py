@@ -874,6 +874,210 @@ def _model_integral(kind, l, c, nrm, a0, a1, b0, b1, gx, gw, out):
                                      swap, c, nrm)
 
 
+#: :func:`_fold_integral` cuts each interval until every singular point of its integrand
+#: (a root, a breakpoint, a complex root pair's nearest point) is at least one segment
+#: length away from each segment, except at an end where it is integrated in a variable
+#: smooth there: an 8-node Gauss rule then errs below ~1e-12 relative (the singularity
+#: lies at 3 in the segment's [-1, 1]: a Bernstein ellipse of 5.8, 5.8^-16).  At most
+#: this many segments per interval (a tangency closer than 2^-40 of the cell).
+_FOLD_SEGMENTS = 96
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _roots2(A, B, C, pos, rad, n):
+    """Append the roots of ``A t^2 + B t + C`` to ``pos, rad`` from index n: real roots
+    with radius 0 (the stable formula; A or B may be 0), a complex pair as its real part
+    and |imaginary part|; returns the new count."""
+    if A == 0.0:
+        if B != 0.0:
+            pos[n] = -C / B
+            rad[n] = 0.0
+            n += 1
+        return n
+    disc = B * B - 4.0 * A * C
+    if disc < 0.0:
+        pos[n] = -B / (2.0 * A)
+        rad[n] = math.sqrt(-disc) / (2.0 * abs(A))
+        return n + 1
+    sq = math.sqrt(disc)
+    q = -0.5 * (B + sq) if B >= 0.0 else -0.5 * (B - sq)
+    if q == 0.0:
+        pos[n] = 0.0
+        rad[n] = 0.0
+        return n + 1
+    pos[n] = q / A
+    rad[n] = 0.0
+    pos[n + 1] = C / q
+    rad[n + 1] = 0.0
+    return n + 2
+
+
+@njit(cache=True, nogil=True)
+def _segments(lo, hi, pos, rad, n, seg):
+    """Cut [lo, hi] for :func:`_fold_integral`: rows of ``seg`` (k, 3) are (start, end,
+    anchor) with anchor -1 (plain), 0 (a singular point at the start) or 1 (at the end);
+    returns k.  ``pos, rad`` (n,): the integrand's singular points (real part, distance
+    from the real line)."""
+    L = hi - lo
+    eps = 1e-14 * max(L, abs(lo), abs(hi))
+    stack = np.empty((2 * _FOLD_SEGMENTS + 2, 2))
+    stack[0, 0] = lo
+    stack[0, 1] = hi
+    ns = 1
+    k = 0
+    while ns > 0 and k < seg.shape[0]:
+        ns -= 1
+        a, b = stack[ns, 0], stack[ns, 1]
+        h = b - a
+        at_a = False
+        at_b = False
+        ok = True
+        for i in range(n):
+            if rad[i] == 0.0 and abs(pos[i] - a) <= eps:
+                at_a = True
+                continue
+            if rad[i] == 0.0 and abs(pos[i] - b) <= eps:
+                at_b = True
+                continue
+            dx = max(a - pos[i], pos[i] - b, 0.0)
+            if dx * dx + rad[i] * rad[i] < h * h:
+                ok = False
+        if ok and at_a and at_b:
+            ok = False
+        if ok or ns + 2 > stack.shape[0] or k + ns + 2 > seg.shape[0] or h <= 4.0 * eps:
+            seg[k, 0] = a
+            seg[k, 1] = b
+            seg[k, 2] = 0.0 if at_a else (1.0 if at_b else -1.0)
+            k += 1
+            continue
+        m = 0.5 * (a + b)
+        # (the right half first off the stack: segments come out in order)
+        stack[ns, 0] = m
+        stack[ns, 1] = b
+        stack[ns + 1, 0] = a
+        stack[ns + 1, 1] = m
+        ns += 2
+    return k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment_node(a, b, anchor, g, gwt):
+    """Node and weight of a Gauss node (``g`` on [0, 1], weight ``gwt``) on [a, b], in
+    ``s = a + (b - a) w^2`` (anchor 0) or ``s = b - (b - a) w^2`` (anchor 1), where a
+    half-integer power of the distance to that end is smooth, else plain."""
+    h = b - a
+    if anchor == 0.0:
+        return a + h * g * g, gwt * 2.0 * h * g
+    if anchor == 1.0:
+        return b - h * g * g, gwt * 2.0 * h * g
+    return a + h * g, gwt * h
+
+
+@njit(cache=True, nogil=True)
+def _fold_integral(lq, c, nrm, gx, gw, out):
+    """out (10,) += the ten moments of a fold model over its cell, ``g_k = sqrt(Q_+) c_k``
+    with Q the quadratic ``lq`` (10,) and c (3, 10) cubics, all in the cell coordinates
+    x, y in [-1, 1] (``nrm`` = centre and half sides, as :func:`_model_value`).
+
+    Q > 0 is a region bounded by a conic.  The inner integral runs along the axis with the
+    larger |dQ/d.| at the centre, over the intervals where Q > 0 between its roots and the
+    cell's sides; the outer one is singular where a root crosses a side (Q(+-1, y) = 0) or
+    two roots meet (the discriminant in x vanishes).  Each is cut at and graded towards
+    its singular points (:func:`_segments`, including complex root pairs near the real
+    line: a near tangency) and integrated on each segment with ``gx, gw`` (Gauss-Legendre
+    on [0, 1]), in a variable smooth at a singular end (:func:`_segment_node`).
+    """
+    swap = abs(lq[2]) > abs(lq[1])
+    # Q in (inner s, outer t): Q = A s^2 + (b0 + b1 t) s + (c0 + c1 t + c2 t^2)
+    if swap:
+        A, b0, b1, c0, c1, c2 = lq[5], lq[2], lq[4], lq[0], lq[1], lq[3]
+    else:
+        A, b0, b1, c0, c1, c2 = lq[3], lq[1], lq[4], lq[0], lq[2], lq[5]
+    ha, hb = nrm[2], nrm[3]
+    jac = ha * hb
+    # Singular points of the outer integrand
+    opos = np.empty(8)
+    orad = np.empty(8)
+    no = 0
+    for side in (-1.0, 1.0):
+        no = _roots2(c2, c1 + side * b1, A + side * b0 + c0, opos, orad, no)
+    no = _roots2(b1 * b1 - 4.0 * A * c2, 2.0 * b0 * b1 - 4.0 * A * c1,
+                 b0 * b0 - 4.0 * A * c0, opos, orad, no)
+    if A == 0.0 and b1 != 0.0:
+        opos[no] = -b0 / b1
+        orad[no] = 0.0
+        no += 1
+    # the real ones inside cut the outer range into pieces
+    bp = np.empty(no + 2)
+    bp[0] = -1.0
+    nb = 1
+    for i in range(no):
+        if orad[i] == 0.0 and -1.0 < opos[i] < 1.0:
+            bp[nb] = opos[i]
+            nb += 1
+    bp[nb] = 1.0
+    nb += 1
+    bs = np.sort(bp[:nb])
+    ng = gx.shape[0]
+    oseg = np.empty((_FOLD_SEGMENTS, 3))
+    iseg = np.empty((_FOLD_SEGMENTS, 3))
+    ipos = np.empty(2)
+    irad = np.empty(2)
+    cut = np.empty(4)
+    for piece in range(nb - 1):
+        if bs[piece + 1] <= bs[piece]:
+            continue
+        nos = _segments(bs[piece], bs[piece + 1], opos, orad, no, oseg)
+        for so in range(nos):
+            for jo in range(ng):
+                t, wt = _segment_node(oseg[so, 0], oseg[so, 1], oseg[so, 2], gx[jo], gw[jo])
+                B = b0 + b1 * t
+                C = c0 + c1 * t + c2 * t * t
+                ni = _roots2(A, B, C, ipos, irad, 0)
+                # the inner intervals: [-1, 1] cut at the real roots inside
+                cut[0] = -1.0
+                nct = 1
+                for i in range(ni):
+                    if irad[i] == 0.0 and -1.0 < ipos[i] < 1.0:
+                        cut[nct] = ipos[i]
+                        nct += 1
+                if nct == 3 and cut[2] < cut[1]:
+                    cut[1], cut[2] = cut[2], cut[1]
+                cut[nct] = 1.0
+                nct += 1
+                for iv in range(nct - 1):
+                    s0, s1 = cut[iv], cut[iv + 1]
+                    if s1 <= s0:
+                        continue
+                    sm = 0.5 * (s0 + s1)
+                    if A * sm * sm + B * sm + C <= 0.0:
+                        continue
+                    nis = _segments(s0, s1, ipos, irad, ni, iseg)
+                    for si in range(nis):
+                        for ji in range(ng):
+                            s, ws = _segment_node(iseg[si, 0], iseg[si, 1], iseg[si, 2],
+                                                  gx[ji], gw[ji])
+                            Q = A * s * s + B * s + C
+                            if Q <= 0.0:
+                                continue
+                            x, y = (t, s) if swap else (s, t)
+                            _rows_add(out, wt * ws * jac * math.sqrt(Q), nrm[0] + ha * x,
+                                      nrm[1] + hb * y, _poly(c[0], x, y), _poly(c[1], x, y),
+                                      _poly(c[2], x, y))
+
+
+@njit(cache=True, nogil=True)
+def _fold_value(lq, c, nrm, a, b):
+    """(phi, g0, g1, g2) of a fold model (:func:`_fold_integral`) at (a, b)."""
+    x = (a - nrm[0]) / nrm[2]
+    y = (b - nrm[1]) / nrm[3]
+    Q = _poly(lq, x, y)
+    if Q <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    phi = math.sqrt(Q)
+    return phi, phi * _poly(c[0], x, y), phi * _poly(c[1], x, y), phi * _poly(c[2], x, y)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _two_groups(sig, k):
     """``(s0, s1, two)``: the signatures of cell k's rays ``sig[k]`` and whether there are
@@ -1044,6 +1248,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         resid = np.zeros(r)
         ln = np.zeros(3)    # L in normalized coordinates
         cn = np.zeros((3, 10))
+        quad = False        # a fold whose l^2 is the quadratic lq (else the plane ln)
+        lq = np.zeros(10)
         if ksel == 1:
             cA, ok = _fit_planes(x, y, T, k, inA, det_min)
             if not ok:
@@ -1104,7 +1310,19 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             cn[0, 0] = sg
             cn[1, :3] = cn1
             cn[2, :3] = cn2
-            # residuals of the plane in l^2 (plus B's fit's residual carried into l:
+            # Across a curved face the pair's squared length is not a plane (a sphere's
+            # is quadratic: 4 (R^2 - rho^2)), nor are the pair's means of t and t^2: fit
+            # them as quadratics where A's rays pin one down.  The fold is then where a
+            # conic, not a line, meets the cell (_fold_integral)
+            lq[:3] = ln
+            pq, quad = _fit_poly(x, y, l2, inA, 2, pivot_min)
+            if quad:
+                lq[:] = pq
+            for q in (1, 2):
+                pg, okg = _fit_poly(x, y, c1 if q == 1 else c2, inA, 2, pivot_min)
+                if okg:
+                    cn[q] = pg
+            # residuals of the model of l^2 (plus B's fit's residual carried into l:
             # |2 l| d)
             rbb = 0.0
             for i in range(r):
@@ -1112,7 +1330,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                     rbb = max(rbb, abs(d[i, 0]))
             for i in range(r):
                 if inA[i]:
-                    resid[i] = (abs(l2[i] - (ln[0] + ln[1] * x[i] + ln[2] * y[i]))
+                    resid[i] = (abs(l2[i] - _poly(lq, x[i], y[i]))
                                 + 2.0 * abs(d[i, 0]) * rbb)
         # L must separate the groups: > 0 on the singular side (B for a kink, A for a fold)
         pos = inB if ksel == 1 else inA
@@ -1123,8 +1341,10 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         if ksel == 1 and sgn < 0:
             for q in range(3):
                 ln[q] = -ln[q]
+        if ksel == 1:
+            lq[:3] = ln
         for i in range(r):
-            Li = ln[0] + ln[1] * x[i] + ln[2] * y[i]
+            Li = _poly(lq, x[i], y[i])
             if (pos[i] and Li <= 0.0) or (not pos[i] and Li > 0.0):
                 ok = False
         if not ok:
@@ -1134,7 +1354,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         # each)
         absL = np.empty(r)
         for i in range(r):
-            absL[i] = abs(ln[0] + ln[1] * x[i] + ln[2] * y[i])
+            absL[i] = abs(_poly(lq, x[i], y[i]))
         near = np.sort(absL)[max(r // 3, 1) - 1]
         rA = 0.0
         rB = 0.0
@@ -1153,20 +1373,31 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         nrm = np.array([ac, bc, ha, hb])
         c = cn
         exact = np.zeros(10)
-        _model_integral(ksel, l, c, nrm, a0, a1, b0, b1, gx, gw, exact)
+        if quad:
+            _fold_integral(lq, c, nrm, gx, gw, exact)
+        else:
+            _model_integral(ksel, l, c, nrm, a0, a1, b0, b1, gx, gw, exact)
         # where L = 0 lies is known to the fit's residual: no ray sits in that band, so
         # no rule sees it; its effect is charged as the model's change when shifted
         for sh in (-1.0, 1.0):
-            ls = l.copy()
-            ls[0] += sh * rho
             alt = np.zeros(10)
-            _model_integral(ksel, ls, c, nrm, a0, a1, b0, b1, gx, gw, alt)
+            if quad:
+                lqs = lq.copy()
+                lqs[0] += sh * rho
+                _fold_integral(lqs, c, nrm, gx, gw, alt)
+            else:
+                ls = l.copy()
+                ls[0] += sh * rho
+                _model_integral(ksel, ls, c, nrm, a0, a1, b0, b1, gx, gw, alt)
             for q in range(10):
                 unc[k, q] = max(unc[k, q], abs(alt[q] - exact[q]))
         own = exact.copy()
         kids = exact.copy()
         for i in range(r):
-            phi, g0, g1, g2 = _model_value(ksel, l, c, nrm, ra[k, i], rb[k, i])
+            if quad:
+                phi, g0, g1, g2 = _fold_value(lq, c, nrm, ra[k, i], rb[k, i])
+            else:
+                phi, g0, g1, g2 = _model_value(ksel, l, c, nrm, ra[k, i], rb[k, i])
             if phi == 0.0:
                 continue
             if i < n_parent:

@@ -200,6 +200,68 @@ def test_model_integral_against_brute_force(kind):
         [1, 0.3, -0.4, 0.09, -0.12, 0.16, 0.027, -0.036, 0.048, -0.064])), rel=1e-14)
 
 
+def _cell_poly(p, sx, sy, f):
+    """The cubic ``p`` (10,) of cell coordinates re-expressed in those of the sub-cell
+    x = sx + f u, y = sy + f v (exactly: a least-squares fit to a 5 x 5 grid)."""
+    from solidray.massprops import _poly
+    uv = [(u, v) for u in np.linspace(-1, 1, 5) for v in np.linspace(-1, 1, 5)]
+    M = np.array([[1, u, v, u * u, u * v, v * v, u ** 3, u * u * v, u * v * v, v ** 3]
+                  for u, v in uv])
+    vals = np.array([_poly(p, sx + f * u, sy + f * v) for u, v in uv])
+    return np.linalg.lstsq(M, vals, rcond=None)[0]
+
+
+@pytest.mark.parametrize("lq", [
+    [1.0, 0.0, 0.0, -1.2, 0.0, -1.2],       # a disc inside the cell
+    [0.2, 1.0, 0.3, 0.0, 0.0, 0.0],         # a line (the plane model)
+    [-0.25, -1.26, -0.11, -0.65, 0.08, -2.04],   # an ellipse cut by the sides
+    [0.07, -0.67, 0.50, 1.52, 1.16, -1.11],  # a hyperbola
+    [-0.02, 0.0, 0.0, 1.0, 0.0, 0.5],       # Q > 0 outside a small ellipse
+    [1e-6, 0.0, 0.8, 1.0, 0.0, 0.0],        # nearly tangent to a line of the rule
+])
+def test_fold_integral_against_its_subdivision_and_brute_force(lq):
+    """The conic fold model's integral over a cell against the sum over its 4^4 sub-cells
+    (each integrated the same way, so that its singular points sit elsewhere) and a
+    midpoint rule.  Measured: 1e-13 to 3e-10 of the largest moment where Q is concave
+    (A < 0) or a plane, 1e-9 where it is convex (where two roots meet the inner integral
+    has a (y - y0) log|y - y0| term, which the square-root variable does not smooth)."""
+    from solidray.massprops import _fold_integral, _gauss, _poly
+    rng = np.random.default_rng(11)
+    q = np.zeros(10)
+    q[:6] = lq
+    c = rng.normal(size=(3, 10))
+    c[:, 6:] = 0.0
+    nrm = np.array([0.3, -0.2, 0.6, 0.4])
+    gx, gw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
+    one = np.zeros(10)
+    _fold_integral(q, c, nrm, gx, gw, one)
+    n = 16
+    f = 1.0 / n
+    fine = np.zeros(10)
+    for i in range(n):
+        for j in range(n):
+            sx, sy = -1 + f * (2 * i + 1), -1 + f * (2 * j + 1)
+            sub = np.array([nrm[0] + nrm[2] * sx, nrm[1] + nrm[3] * sy, nrm[2] * f,
+                            nrm[3] * f])
+            _fold_integral(_cell_poly(q, sx, sy, f),
+                           np.array([_cell_poly(c[k], sx, sy, f) for k in range(3)]), sub,
+                           gx, gw, fine)
+    scale = np.abs(fine).max()
+    assert scale > 0
+    assert np.abs(one - fine).max() <= 1e-8 * scale
+    m = 1000
+    x = -1 + (np.arange(m) + 0.5) / m * 2
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    mono = [np.ones_like(X), X, Y, X * X, X * Y, Y * Y]
+    phi = np.sqrt(np.maximum(sum(q[k] * mono[k] for k in range(6)), 0.0))
+    g = [phi * sum(c[k, j] * mono[j] for j in range(6)) for k in range(3)]
+    A, B = nrm[0] + nrm[2] * X, nrm[1] + nrm[3] * Y
+    rows = [g[0], A * g[0], B * g[0], g[1], A * A * g[0], B * B * g[0], g[2], A * B * g[0],
+            A * g[1], B * g[1]]
+    brute = np.array([r.sum() for r in rows]) * 4.0 / m / m * nrm[2] * nrm[3]
+    assert np.abs(one - brute).max() <= 2e-5 * scale
+
+
 def test_fit_poly_recovers_cubics_and_refuses_thin_strips():
     from solidray.massprops import _fit_poly, _poly
     rng = np.random.default_rng(7)
