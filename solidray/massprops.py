@@ -38,9 +38,11 @@ of the two groups' models of the ray sums switched on across the line where they
 (T0 planes, whose difference places the line; T1 and T2, quadratic and cubic across plane
 faces, fitted to those degrees where each group's rays pin them down: :func:`_fit_poly`);
 a fold (one group has an extra pair of crossings of *one* face, which merge at the
-silhouette) is ``sqrt(L_+)`` times plane models, with ``L`` a plane model of the pair's
-squared length (smooth across the fold).  ``g`` is integrated exactly over the cell
-(:func:`_model_integral`), the rules integrate only ``f - g``: the value is
+silhouette) is ``sqrt(L_+)`` times models of the pair's means of t and t^2, with ``L`` a
+model of the pair's squared length (smooth across the fold): quadratics where the
+group's rays pin them down (the fold then lies on a conic), else planes.  ``g`` is
+integrated over the cell (:func:`_model_integral` for a line, :func:`_conic_integral` for
+a conic), the rules integrate only ``f - g``: the value is
 ``int g + R(f - g)`` for both the cell's own rule and its children's, so the difference of
 the two measures what the model leaves.  A model is used only if its line separates the
 two groups' rays exactly and every fit is well posed; its own uncertainty (its integral's
@@ -874,7 +876,7 @@ def _model_integral(kind, l, c, nrm, a0, a1, b0, b1, gx, gw, out):
                                      swap, c, nrm)
 
 
-#: :func:`_fold_integral` cuts each interval until every singular point of its integrand
+#: :func:`_conic_integral` cuts each interval until every singular point of its integrand
 #: (a root, a breakpoint, a complex root pair's nearest point) is at least one segment
 #: length away from each segment, except at an end where it is integrated in a variable
 #: smooth there: an 8-node Gauss rule then errs below ~1e-12 relative (the singularity
@@ -914,7 +916,7 @@ def _roots2(A, B, C, pos, rad, n):
 
 @njit(cache=True, nogil=True)
 def _segments(lo, hi, pos, rad, n, seg):
-    """Cut [lo, hi] for :func:`_fold_integral`: rows of ``seg`` (k, 3) are (start, end,
+    """Cut [lo, hi] for :func:`_conic_integral`: rows of ``seg`` (k, 3) are (start, end,
     anchor) with anchor -1 (plain), 0 (a singular point at the start) or 1 (at the end);
     returns k.  ``pos, rad`` (n,): the integrand's singular points (real part, distance
     from the real line)."""
@@ -974,10 +976,11 @@ def _segment_node(a, b, anchor, g, gwt):
 
 
 @njit(cache=True, nogil=True)
-def _fold_integral(lq, c, nrm, gx, gw, out):
-    """out (10,) += the ten moments of a fold model over its cell, ``g_k = sqrt(Q_+) c_k``
-    with Q the quadratic ``lq`` (10,) and c (3, 10) cubics, all in the cell coordinates
-    x, y in [-1, 1] (``nrm`` = centre and half sides, as :func:`_model_value`).
+def _conic_integral(lq, c, nrm, gx, gw, out, root):
+    """out (10,) += the ten moments of a model on a conic over its cell: a fold's
+    ``g_k = sqrt(Q_+) c_k`` (``root``) or a kink's ``g_k = [Q > 0] c_k``, with Q the
+    quadratic ``lq`` (10,) and c (3, 10) cubics, all in the cell coordinates x, y in
+    [-1, 1] (``nrm`` = centre and half sides, as :func:`_model_value`).
 
     Q > 0 is a region bounded by a conic.  The inner integral runs along the axis with the
     larger |dQ/d.| at the centre, over the intervals where Q > 0 between its roots and the
@@ -1061,21 +1064,34 @@ def _fold_integral(lq, c, nrm, gx, gw, out):
                             if Q <= 0.0:
                                 continue
                             x, y = (t, s) if swap else (s, t)
-                            _rows_add(out, wt * ws * jac * math.sqrt(Q), nrm[0] + ha * x,
+                            phi = math.sqrt(Q) if root else 1.0
+                            _rows_add(out, wt * ws * jac * phi, nrm[0] + ha * x,
                                       nrm[1] + hb * y, _poly(c[0], x, y), _poly(c[1], x, y),
                                       _poly(c[2], x, y))
 
 
 @njit(cache=True, nogil=True)
-def _fold_value(lq, c, nrm, a, b):
-    """(phi, g0, g1, g2) of a fold model (:func:`_fold_integral`) at (a, b)."""
+def _conic_value(lq, c, nrm, a, b, root):
+    """(phi, g0, g1, g2) of a model on a conic (:func:`_conic_integral`) at (a, b)."""
     x = (a - nrm[0]) / nrm[2]
     y = (b - nrm[1]) / nrm[3]
     Q = _poly(lq, x, y)
     if Q <= 0.0:
         return 0.0, 0.0, 0.0, 0.0
-    phi = math.sqrt(Q)
+    phi = math.sqrt(Q) if root else 1.0
     return phi, phi * _poly(c[0], x, y), phi * _poly(c[1], x, y), phi * _poly(c[2], x, y)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _graph_conic(lq):
+    """Whether the quadratic ``lq`` (cell coordinates) rises strictly along its linear
+    part's gradient g everywhere in the cell, so that Q = 0 there is one curve, a graph
+    over the direction across g: the sum M of its quadratic coefficients' magnitudes at
+    most |g| / 4 (its gradient's quadratic part is at most 2 sqrt(2) M in the cell).  A
+    fitted conic with a second branch or a closed loop in the cell could hold a region
+    where the model is on that no ray samples, an error no rule would see."""
+    g = math.sqrt(lq[1] * lq[1] + lq[2] * lq[2])
+    return abs(lq[3]) + abs(lq[4]) + abs(lq[5]) <= 0.25 * g
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -1138,23 +1154,26 @@ def _fit_planes(x, y, T, k, sel, det_min):
 
 @njit(cache=True, nogil=True)
 def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min,
-                          pivot_min):
+                          pivot_min, kink_conic=True):
     """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
 
     A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
     as a smooth part plus one singular part ``g``.  If A's faces are B's with two
     consecutive crossings of *one* face inserted, the cell holds a fold (silhouette) where
     that pair merges: with B's plane model extended into A, the pair's signed length
-    ``l`` has ``l^2`` smooth, modelled by a plane L, and ``g_k = sqrt(L_+) c_k(a, b)``
-    with ``c_k`` plane models of the pair's part of T_k over |l|.  Otherwise, if A and B
-    cross equally many faces (one face replaced by another: a projected edge) or A's are
-    B's with a pair of *different* faces inserted (a span that shrinks to an edge), the
-    chord is continuous with a kink: the plane models of A's and B's ray sums (least
-    squares) meet on the line L = 0, ``g = (T_B - T_A)(a, b) [L > 0]``.  The correction of a rule R is
-    ``int g - R(g)``, so R(f) + correction = int g + R(f - g): the rule only integrates the
-    (smoother) rest.  The models are accepted only if L separates the groups exactly (every
-    A ray on one side, every B ray on the other) and every fit is well posed; otherwise the
-    correction is 0 and the cell is left to subdivision.
+    ``l`` has ``l^2`` smooth, modelled by L, and ``g_k = sqrt(L_+) c_k(a, b)`` with
+    ``c_k`` models of the pair's part of T_k over |l|.  Otherwise, if A and B cross
+    equally many faces (one face replaced by another: a projected edge) or A's are B's
+    with a pair of *different* faces inserted (a span that shrinks to an edge), the chord
+    is continuous with a kink: the models of A's and B's ray sums (least squares) meet
+    where L = T0_B - T0_A = 0, ``g = (T_B - T_A)(a, b) [L > 0]``.  The models are
+    quadratics (L, the fold's c_k, the kink's T0 and T1; the kink's T2 a cubic) where the
+    group's rays pin them down (:func:`_fit_poly`), else planes: L = 0 is then a conic
+    (:func:`_conic_integral`), else a line (:func:`_model_integral`).  The correction of a
+    rule R is ``int g - R(g)``, so R(f) + correction = int g + R(f - g): the rule only
+    integrates the (smoother) rest.  The models are accepted only if L separates the
+    groups exactly (every A ray on one side, every B ray on the other) and every plane fit
+    is well posed; otherwise the correction is 0 and the cell is left to subdivision.
 
     Parameters
     ----------
@@ -1177,15 +1196,18 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     det_min : float
         Fits with a thinner spread of rays are refused (see :func:`_fit_linear`).
     pivot_min : float
-        A kink's quadratic and cubic fits of T1 and T2 with a thinner spread of rays fall
-        back to a lower degree (see :func:`_fit_poly`).
+        Quadratic and cubic fits with a thinner spread of rays fall back to a lower degree
+        (see :func:`_fit_poly`).
+    kink_conic : bool
+        Let a kink's T0 fits be quadratics (its L = 0 a conic); False keeps them planes
+        (for side-by-side measurements).
 
     Returns
     -------
     corr_own, corr_kids : (m, 10) float
     unc : (m, 10) float
-        The model's own uncertainty: how much its integral changes when its line L = 0
-        moves by the fits' largest residual (the band no ray samples).
+        The model's own uncertainty: how much its integral changes when L moves by the
+        fits' largest residual near L = 0 (the band no ray samples).
     kind : (m,) int
         0 none, 1 kink, 2 fold.
     """
@@ -1248,7 +1270,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         resid = np.zeros(r)
         ln = np.zeros(3)    # L in normalized coordinates
         cn = np.zeros((3, 10))
-        quad = False        # a fold whose l^2 is the quadratic lq (else the plane ln)
+        quad = False        # a model on the conic lq = 0 (else on the line ln = 0)
         lq = np.zeros(10)
         if ksel == 1:
             cA, ok = _fit_planes(x, y, T, k, inA, det_min)
@@ -1274,12 +1296,30 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                                 cn[q, :3] -= cB[q]
                                 cn[q] += pg
                             break
+            # Across curved faces T0 is not a plane either, and their edge projects to a
+            # curve: where both groups' rays pin them down, T0's fits are quadratics and
+            # the kink lies where they meet, on a conic
+            okA = okB = False
+            pA = np.zeros(10)
+            pB = np.zeros(10)
+            if kink_conic:
+                pA, okA = _fit_poly(x, y, T[k, :, 0], inA, 2, pivot_min)
+                pB, okB = _fit_poly(x, y, T[k, :, 0], inB, 2, pivot_min)
+            if okA and okB and _graph_conic(pB - pA):
+                quad = True
+                cn[0] = pB - pA
+                lq[:] = cn[0]
+            else:
+                pA[:] = 0.0
+                pB[:] = 0.0
+                pA[:3] = cA[0]
+                pB[:3] = cB[0]
             # residuals of the fits that place the line
             for i in range(r):
                 if inA[i]:
-                    resid[i] = abs(T[k, i, 0] - (cA[0, 0] + cA[0, 1] * x[i] + cA[0, 2] * y[i]))
+                    resid[i] = abs(T[k, i, 0] - _poly(pA, x[i], y[i]))
                 else:
-                    resid[i] = abs(T[k, i, 0] - (cB[0, 0] + cB[0, 1] * x[i] + cB[0, 2] * y[i]))
+                    resid[i] = abs(T[k, i, 0] - _poly(pB, x[i], y[i]))
         else:
             d = np.zeros((r, 3))
             for i in range(r):
@@ -1313,9 +1353,10 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             # Across a curved face the pair's squared length is not a plane (a sphere's
             # is quadratic: 4 (R^2 - rho^2)), nor are the pair's means of t and t^2: fit
             # them as quadratics where A's rays pin one down.  The fold is then where a
-            # conic, not a line, meets the cell (_fold_integral)
+            # conic, not a line, meets the cell (_conic_integral)
             lq[:3] = ln
             pq, quad = _fit_poly(x, y, l2, inA, 2, pivot_min)
+            quad = quad and _graph_conic(pq)
             if quad:
                 lq[:] = pq
             for q in (1, 2):
@@ -1334,15 +1375,17 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                                 + 2.0 * abs(d[i, 0]) * rbb)
         # L must separate the groups: > 0 on the singular side (B for a kink, A for a fold)
         pos = inB if ksel == 1 else inA
+        if ksel == 1 and not quad:
+            lq[:3] = ln
         sgn = 0.0
         for i in range(r):
             if pos[i]:
-                sgn += ln[0] + ln[1] * x[i] + ln[2] * y[i]
+                sgn += _poly(lq, x[i], y[i])
         if ksel == 1 and sgn < 0:
+            for q in range(10):
+                lq[q] = -lq[q]
             for q in range(3):
                 ln[q] = -ln[q]
-        if ksel == 1:
-            lq[:3] = ln
         for i in range(r):
             Li = _poly(lq, x[i], y[i])
             if (pos[i] and Li <= 0.0) or (not pos[i] and Li > 0.0):
@@ -1374,7 +1417,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         c = cn
         exact = np.zeros(10)
         if quad:
-            _fold_integral(lq, c, nrm, gx, gw, exact)
+            _conic_integral(lq, c, nrm, gx, gw, exact, ksel == 2)
         else:
             _model_integral(ksel, l, c, nrm, a0, a1, b0, b1, gx, gw, exact)
         # where L = 0 lies is known to the fit's residual: no ray sits in that band, so
@@ -1384,7 +1427,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             if quad:
                 lqs = lq.copy()
                 lqs[0] += sh * rho
-                _fold_integral(lqs, c, nrm, gx, gw, alt)
+                _conic_integral(lqs, c, nrm, gx, gw, alt, ksel == 2)
             else:
                 ls = l.copy()
                 ls[0] += sh * rho
@@ -1395,7 +1438,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         kids = exact.copy()
         for i in range(r):
             if quad:
-                phi, g0, g1, g2 = _fold_value(lq, c, nrm, ra[k, i], rb[k, i])
+                phi, g0, g1, g2 = _conic_value(lq, c, nrm, ra[k, i], rb[k, i], ksel == 2)
             else:
                 phi, g0, g1, g2 = _model_value(ksel, l, c, nrm, ra[k, i], rb[k, i])
             if phi == 0.0:

@@ -460,7 +460,10 @@ MASSPROPS_CAST_BLOCK = 8192
 
 #: Gauss-Legendre points per direction when integrating a cell's kink or fold model (no
 #: rays: the model is a formula).  8 points integrate the kink model's polynomial pieces
-#: exactly and the fold's, after the square-root substitutions, to ~1e-12 relative.
+#: exactly and a fold's on a line, after the square-root substitutions, to ~1e-12
+#: relative; a fold on a conic (massprops._fold_integral, per segment of its graded cut)
+#: to 1e-13 .. 1e-9 of the cell's largest moment
+#: (``test_fold_integral_against_its_subdivision_and_brute_force``).
 MASSPROPS_MODEL_GAUSS = 8
 
 #: A cell's kink/fold model is refused (the cell is left to subdivision) when the rays a

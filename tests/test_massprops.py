@@ -219,13 +219,14 @@ def _cell_poly(p, sx, sy, f):
     [-0.02, 0.0, 0.0, 1.0, 0.0, 0.5],       # Q > 0 outside a small ellipse
     [1e-6, 0.0, 0.8, 1.0, 0.0, 0.0],        # nearly tangent to a line of the rule
 ])
-def test_fold_integral_against_its_subdivision_and_brute_force(lq):
-    """The conic fold model's integral over a cell against the sum over its 4^4 sub-cells
+@pytest.mark.parametrize("root", [True, False])
+def test_conic_integral_against_its_subdivision_and_brute_force(lq, root):
+    """A model on a conic (a fold's sqrt(Q_+), ``root``, or a kink's [Q > 0]): its integral over a cell against the sum over its 4^4 sub-cells
     (each integrated the same way, so that its singular points sit elsewhere) and a
     midpoint rule.  Measured: 1e-13 to 3e-10 of the largest moment where Q is concave
     (A < 0) or a plane, 1e-9 where it is convex (where two roots meet the inner integral
     has a (y - y0) log|y - y0| term, which the square-root variable does not smooth)."""
-    from solidray.massprops import _fold_integral, _gauss, _poly
+    from solidray.massprops import _conic_integral, _gauss, _poly
     rng = np.random.default_rng(11)
     q = np.zeros(10)
     q[:6] = lq
@@ -234,7 +235,7 @@ def test_fold_integral_against_its_subdivision_and_brute_force(lq):
     nrm = np.array([0.3, -0.2, 0.6, 0.4])
     gx, gw = _gauss(tolerances.MASSPROPS_MODEL_GAUSS)
     one = np.zeros(10)
-    _fold_integral(q, c, nrm, gx, gw, one)
+    _conic_integral(q, c, nrm, gx, gw, one, root)
     n = 16
     f = 1.0 / n
     fine = np.zeros(10)
@@ -243,9 +244,9 @@ def test_fold_integral_against_its_subdivision_and_brute_force(lq):
             sx, sy = -1 + f * (2 * i + 1), -1 + f * (2 * j + 1)
             sub = np.array([nrm[0] + nrm[2] * sx, nrm[1] + nrm[3] * sy, nrm[2] * f,
                             nrm[3] * f])
-            _fold_integral(_cell_poly(q, sx, sy, f),
+            _conic_integral(_cell_poly(q, sx, sy, f),
                            np.array([_cell_poly(c[k], sx, sy, f) for k in range(3)]), sub,
-                           gx, gw, fine)
+                           gx, gw, fine, root)
     scale = np.abs(fine).max()
     assert scale > 0
     assert np.abs(one - fine).max() <= 1e-8 * scale
@@ -253,13 +254,16 @@ def test_fold_integral_against_its_subdivision_and_brute_force(lq):
     x = -1 + (np.arange(m) + 0.5) / m * 2
     X, Y = np.meshgrid(x, x, indexing="ij")
     mono = [np.ones_like(X), X, Y, X * X, X * Y, Y * Y]
-    phi = np.sqrt(np.maximum(sum(q[k] * mono[k] for k in range(6)), 0.0))
+    Q = sum(q[k] * mono[k] for k in range(6))
+    phi = np.sqrt(np.maximum(Q, 0.0)) if root else (Q > 0).astype(float)
     g = [phi * sum(c[k, j] * mono[j] for j in range(6)) for k in range(3)]
     A, B = nrm[0] + nrm[2] * X, nrm[1] + nrm[3] * Y
     rows = [g[0], A * g[0], B * g[0], g[1], A * A * g[0], B * B * g[0], g[2], A * B * g[0],
             A * g[1], B * g[1]]
     brute = np.array([r.sum() for r in rows]) * 4.0 / m / m * nrm[2] * nrm[3]
-    assert np.abs(one - brute).max() <= 2e-5 * scale
+    # (the midpoint rule across the conic: its error ~ the cells it cuts, h^2 each, x a
+    # jump in [Q > 0]'s case, a square root's in the fold's)
+    assert np.abs(one - brute).max() <= (2e-5 if root else 1e-4) * scale
 
 
 def test_fit_poly_recovers_cubics_and_refuses_thin_strips():
@@ -282,18 +286,15 @@ def test_fit_poly_recovers_cubics_and_refuses_thin_strips():
     assert not _fit_poly(col, y, v, np.ones(45, bool), 2, pivot)[1]
 
 
-def test_kink_model_of_plane_faces_is_exact_for_every_moment():
-    """One projected edge between two plane faces: the chord is linear on either side, so
-    T1 and T2 are quadratic and cubic there.  With the kink model's fits to those degrees
-    the cell's own rule and its children's agree with the exact moments for all ten to
-    rounding (2e-15 here; each side holds about half of the 45 rays); with plane fits (what
-    the model had before session 15) the second moments' remainder kink stays: 6e-4 and
-    4e-5 of them for the cell's own rule and its children's."""
-    from solidray.massprops import _gauss, _singular_corrections
+def _kink_cell(exit1, exit2, cell=(0.1, 0.5, 0.2, 0.6)):
+    """A cell's 45 rays (its own 3 x 3 Gauss points, then its children's) through a solid
+    entered at t = 0 and left through face 1 or face 2, whichever is nearer (t =
+    exit1(a, b), exit2(a, b), vectorized), as :func:`_singular_corrections` takes them,
+    with the exact moments over the cell (per b, Gauss on the a-intervals between the
+    roots of exit1 - exit2, found on a fine grid and polished)."""
+    from solidray.massprops import _gauss
     gx3, gw3 = _gauss(3)
-    a0, a1, b0, b1 = 0.1, 0.5, 0.2, 0.6
-    p1 = (1.0, 0.3, 0.2)        # exit through face 1: t = 1 + 0.3 a + 0.2 b
-    p2 = (1.26, -0.4, 0.1)      # ... or face 2; the edge is a = (0.26 - 0.1 b) / 0.7
+    a0, a1, b0, b1 = cell
 
     def rule(r):
         ra, rb, w = [], [], []
@@ -307,14 +308,12 @@ def test_kink_model_of_plane_faces_is_exact_for_every_moment():
 
     am, bm = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
     kids = [(a0, am, b0, bm), (a0, am, bm, b1), (am, a1, b0, bm), (am, a1, bm, b1)]
-    ra, rb, w = (np.array(v) for v in zip(*[rule([r]) for r in [(a0, a1, b0, b1)] + kids]))
-    ra, rb, w = (np.concatenate(v) for v in (ra, rb, w))
-    e1 = p1[0] + p1[1] * ra + p1[2] * rb
-    e2 = p2[0] + p2[1] * ra + p2[2] * rb
-    te = np.minimum(e1, e2)     # entry at t = 0, exit at the nearer plane
+    ra, rb, w = (np.concatenate(v) for v in zip(*[rule([r]) for r in [cell] + kids]))
+    ra, rb, w = (np.asarray(v, float) for v in (ra, rb, w))
+    e1, e2 = exit1(ra, rb), exit2(ra, rb)
+    te = np.minimum(e1, e2)
     T = np.stack([te, te ** 2 / 2, te ** 3 / 3], axis=1)
     first = e1 <= e2
-    sig = np.where(first, 10, 20)
     faces = np.full((45, 16), -1)
     faces[:, 0] = 0
     faces[:, 1] = np.where(first, 1, 2)
@@ -324,35 +323,76 @@ def test_kink_model_of_plane_faces_is_exact_for_every_moment():
                          b * b * T[:, 0], T[:, 2], a * b * T[:, 0], a * T[:, 1],
                          b * T[:, 1]], axis=1)
 
-    # exact: per b, Gauss on both sides of the edge (polynomial pieces)
-    gx, gw = _gauss(12)
+    gx, gw = _gauss(16)
     exact = np.zeros(10)
     for bj, wj in zip(b0 + (b1 - b0) * gx, (b1 - b0) * gw):
-        ae = (0.26 - 0.1 * bj) / 0.7
-        for s, e in ((a0, ae), (ae, a1)):
-            a = s + (e - s) * gx
+        grid = np.linspace(a0, a1, 2001)
+        f = exit1(grid, np.full_like(grid, bj)) - exit2(grid, np.full_like(grid, bj))
+        cuts = [a0]
+        for i in np.flatnonzero(np.sign(f[:-1]) != np.sign(f[1:])):
+            lo, hi = grid[i], grid[i + 1]
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                fm = exit1(np.array([mid]), np.array([bj]))[0] - exit2(
+                    np.array([mid]), np.array([bj]))[0]
+                lo, hi = (mid, hi) if np.sign(fm) == np.sign(f[i]) else (lo, mid)
+            cuts.append(0.5 * (lo + hi))
+        cuts.append(a1)
+        for s_, e_ in zip(cuts[:-1], cuts[1:]):
+            a = s_ + (e_ - s_) * gx
             b = np.full_like(a, bj)
-            t = np.minimum(p1[0] + p1[1] * a + p1[2] * b, p2[0] + p2[1] * a + p2[2] * b)
+            t = np.minimum(exit1(a, b), exit2(a, b))
             Te = np.stack([t, t ** 2 / 2, t ** 3 / 3], axis=1)
-            exact += wj * ((e - s) * gw) @ rows(a, b, Te)
-    base = w[:, None] * rows(ra, rb, T)
+            exact += wj * ((e_ - s_) * gw) @ rows(a, b, Te)
+    return ra, rb, w, T, np.where(first, 10, 20), faces, np.array([cell]), exact, (
+        w[:, None] * rows(ra, rb, T))
 
-    def errors(pivot_min):
-        co, ck, unc, kind = _singular_corrections(
-            ra[None], rb[None], T[None], sig[None].astype(np.int64),
-            np.full((1, 45), 2, np.int64), faces[None].astype(np.int64), w[None],
-            np.array([[a0, a1, b0, b1]]), 9, *_gauss(8), tolerances.MASSPROPS_MODEL_DET_MIN,
-            pivot_min)
-        assert kind[0] == 1
-        own = base[:9].sum(axis=0) + co[0]
-        kid = base[9:].sum(axis=0) + ck[0]
-        return (np.abs(own - exact) / np.abs(exact)).max(), (
-            np.abs(kid - exact) / np.abs(exact)).max()
 
-    own, kid = errors(tolerances.MASSPROPS_MODEL_PIVOT_MIN)
-    assert own < 1e-12 and kid < 1e-12
-    own, kid = errors(np.inf)      # plane fits only
-    assert own > 1e-4 and kid > 1e-5
+def _kink_errors(data, pivot_min, kink_conic=True, moments=slice(None)):
+    """(kind, own rule's error, children's error) of :func:`_singular_corrections` on
+    :func:`_kink_cell`'s data, relative per moment, the largest over ``moments``."""
+    from solidray.massprops import _gauss, _singular_corrections
+    ra, rb, w, T, sig, faces, rect, exact, base = data
+    co, ck, unc, kind = _singular_corrections(
+        ra[None], rb[None], T[None], sig[None].astype(np.int64), np.full((1, 45), 2, np.int64),
+        faces[None].astype(np.int64), w[None], rect, 9, *_gauss(8),
+        tolerances.MASSPROPS_MODEL_DET_MIN, pivot_min, kink_conic)
+    own = base[:9].sum(axis=0) + co[0]
+    kid = base[9:].sum(axis=0) + ck[0]
+    rel = lambda v: (np.abs(v - exact) / np.abs(exact))[moments].max()
+    return kind[0], rel(own), rel(kid)
+
+
+def test_kink_model_of_plane_faces_is_exact_for_every_moment():
+    """One projected edge between two plane faces: the chord is linear on either side, so
+    T1 and T2 are quadratic and cubic there.  With the kink model's fits to those degrees
+    the cell's own rule and its children's agree with the exact moments for all ten to
+    rounding (2e-15 here; each side holds about half of the 45 rays); with plane fits (what
+    the model had before session 15) the second moments' remainder kink stays: 6e-4 and
+    4e-5 of them for the cell's own rule and its children's."""
+    data = _kink_cell(lambda a, b: 1.0 + 0.3 * a + 0.2 * b,
+                      lambda a, b: 1.26 - 0.4 * a + 0.1 * b)   # edge a = (0.26 - 0.1 b) / 0.7
+    kind, own, kid = _kink_errors(data, tolerances.MASSPROPS_MODEL_PIVOT_MIN)
+    assert kind == 1 and own < 1e-12 and kid < 1e-12
+    kind, own, kid = _kink_errors(data, np.inf)      # plane fits only
+    assert kind == 1 and own > 1e-4 and kid > 1e-5
+
+
+def test_kink_model_on_a_curved_edge():
+    """A curved face (exit t quadratic in a, b) meets a plane one: their edge projects to
+    a conic.  With T0's fits quadratics the kink lies on that conic and the moments of T0
+    (volume, first and second plane moments) are exact to rounding (7e-16); with plane
+    fits and a line (before session 15) they are off by 7e-4 (the cell's own rule) and
+    4e-5 (its children's)."""
+    data = _kink_cell(lambda a, b: 1.0 + 0.3 * a + 0.2 * b + 0.8 * a * a + 0.3 * b * b,
+                      lambda a, b: 1.36 - 0.4 * a + 0.1 * b)
+    t0_moments = [0, 1, 2, 4, 5, 7]
+    kind, own, kid = _kink_errors(data, tolerances.MASSPROPS_MODEL_PIVOT_MIN,
+                                  moments=t0_moments)
+    assert kind == 1 and own < 1e-11 and kid < 1e-11
+    kind, own, kid = _kink_errors(data, tolerances.MASSPROPS_MODEL_PIVOT_MIN,
+                                  kink_conic=False, moments=t0_moments)
+    assert kind == 0 or min(own, kid) > 1e-5
 
 
 def test_direction_is_generic():
