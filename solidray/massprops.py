@@ -1447,6 +1447,23 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 _rows_add(own, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
             else:
                 _rows_add(kids, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
+        if quad and ksel == 1:
+            # A kink's conic bends between the rays where nothing checks it (a thin
+            # ellipse's end: session 15's exact-solid hunt, a hemisphere whose base the
+            # rays graze, where coarse cells' conics left 8e-7 of a second moment on
+            # estimates of 5e-11): the value it gives is uncertain by at least its
+            # difference from the line model's (T0's plane fits)
+            cl = cn.copy()
+            cl[0, :] = 0.0
+            cl[0, :3] = cB[0] - cA[0]
+            line = np.zeros(10)
+            _model_integral(1, l, cl, nrm, a0, a1, b0, b1, gx, gw, line)
+            for i in range(n_parent, r):
+                phi, g0, g1, g2 = _model_value(1, l, cl, nrm, ra[k, i], rb[k, i])
+                if phi != 0.0:
+                    _rows_add(line, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
+            for q in range(10):
+                unc[k, q] = max(unc[k, q], abs(kids[q] - line[q]))
         corr_own[k] = own
         corr_kids[k] = kids
         kind[k] = ksel
@@ -2088,7 +2105,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                             frame, scale, tolerance, volume_only)
         if progress is not None:
             progress(counts["rays"], r_q / q_share)
-        split = leaf_force & can
+        # A leaf charged for hidden structure is split regardless, as an unmodelled one
+        # is, while it is coarser than 2**-UNMODELLED_LEVELS of the plane and its whole
+        # content could exceed the volume's tolerance: its charge takes the chord where
+        # a probe saw the structure, which need not bound the chord inside it (a box's
+        # corner poking into a leaf, seen at its tip: session 15's exact-solid hunt, a
+        # rotated box whose two such leaves held 2.2e-7 of the volume each on charges of
+        # 2.5e-9)
+        hforce = hidden & (lv + 1 < bare_level) & (
+            span[0] * span[1] / (nx * ny * 4.0 ** lv) * chord > tolerance * scale[0])
+        force_now = leaf_force | hforce
+        split = force_now & can
         if r_q <= q_share and not split.any():
             converged = True
             break
@@ -2114,7 +2141,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             break
         if int(split.sum()) > allowed:
             cand = np.flatnonzero(split)
-            pri = np.where(leaf_force[cand], np.inf, s[cand])
+            pri = np.where(force_now[cand], np.inf, s[cand])
             keep_c = cand[np.lexsort((leaf_cell[cand], -pri))[:allowed]]
             split[:] = False
             split[keep_c] = True

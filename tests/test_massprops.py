@@ -1381,3 +1381,50 @@ def test_edge_probes_of_a_raw_patch_set_are_counted():
     assert 3.5 * len(P) <= dense <= 4.2 * len(P)      # ~2 curves per patch, both sides
     assert coarse <= 0.11 * dense + 2
     assert mass_properties(P, 1e-2).total.rays < 20000
+
+
+# Session 15's exact-solid hunt (a helper's 61 solids with closed-form properties, at 1e-6):
+# two orientations whose estimates fell below the actual error once the kink and fold
+# models got their quadratic fits, frozen here with their rotations.
+_HUNT_ROTATIONS = {
+    "box": [[-0.5792111039221133, 0.5198956238082645, 0.6278718320153743],
+            [0.3742881527590702, 0.8538495113308219, -0.36173110276048903],
+            [-0.7241704742652312, 0.025486316821621446, -0.6891498907040021]],
+    "hemisphere": [[-0.9074298862602062, 0.3588428846430884, -0.2186384816605172],
+                   [0.12568395681501243, -0.2647151017024555, -0.956101175571906],
+                   [-0.40096701176170496, -0.8950741304895845, 0.1951096010123618]],
+}
+
+
+@pytest.mark.parametrize("case", ["box", "hemisphere"])
+def test_hunt_orientations_within_their_estimates(tmp_path, case):
+    """A 1 x 2 x 3 box (two leaves where a projected corner pokes in, seen only at its tip
+    by a boundary ray, held 2.2e-7 of the volume each on hidden-structure charges of
+    2.5e-9: now split like unmodelled leaves) and a unit hemisphere whose base the rays
+    graze (83 degrees: its rim projects to a thin ellipse, where coarse cells' conic kinks
+    left 8e-7 of a second moment on estimates of 5e-11: now charged their difference from
+    the line model).  Both reported converged with errors 2.4x-2.8x their estimates."""
+    import cadquery as cq
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Trsf
+    R = np.array(_HUNT_ROTATIONS[case])
+    if case == "box":
+        shape = cq.Solid.makeBox(1.0, 2.0, 3.0)
+        V, c = 6.0, np.array([0.5, 1.0, 1.5])
+        I = V / 12.0 * np.diag([2 ** 2 + 3 ** 2, 1 ** 2 + 3 ** 2, 1 ** 2 + 2 ** 2])
+    else:
+        shape = cq.Solid.makeSphere(1.0, angleDegrees1=0, angleDegrees2=90)
+        V, c = 2.0 * math.pi / 3.0, np.array([0.0, 0.0, 3.0 / 8.0])
+        I = V * np.diag([83.0 / 320.0, 83.0 / 320.0, 2.0 / 5.0])
+    tr = gp_Trsf()
+    tr.SetValues(*R[0], 0.0, *R[1], 0.0, *R[2], 0.0)
+    shape = cq.Shape.cast(BRepBuilderAPI_Transform(shape.wrapped, tr, True).Shape())
+    path = tmp_path / f"{case}.step"
+    cq.exporters.export(cq.Workplane().add(shape), str(path))
+    mp = mass_properties(path, tolerance=1e-6)
+    s = mp.solids[0]
+    assert s.converged
+    est = s.error_estimate
+    assert abs(s.volume - V) <= est["volume"]
+    assert np.linalg.norm(np.asarray(s.center_of_mass) - R @ c) <= est["center_of_mass"]
+    assert np.linalg.norm(np.asarray(s.inertia) - R @ I @ R.T) <= est["inertia"]
