@@ -55,7 +55,8 @@ tolerance, since their parent-children difference can agree by accident.
 *Hidden structure* (:func:`_hidden_structure`).  A leaf whose value rays do not see a
 structure that one of its children's corner rays, or a finer neighbour's ray on its
 boundary, sees (a hole between the rays, a silhouette clipping an empty cell) is charged
-its area times the smallest chord difference between that ray and its value rays.
+its area times the smallest chord difference between that ray and its value rays, and
+split regardless, as an unmodelled cell is (that chord need not bound the chord inside).
 
 Refinement is greedy and global: each round, the leaves whose scaled errors are largest
 are split until the rest would be ``MASSPROPS_SPLIT_GOAL`` of what the budget allows;

@@ -375,7 +375,9 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 #: and 2e-10 (the whole estimate, 4.0e-7, held the 3.0e-7 total only by what the other
 #: leaves over-charge); with 8 the largest such leaf error is 2.5e-8 (estimate 7e-10:
 #: single leaves stay unreliable; summed, these leaves' estimate is 0.9 of their errors)
-#: and the total 4.8e-8.
+#: and the total 4.8e-8.  Leaves charged for hidden structure are split down to the same
+#: level (session 15: a rotated box's corner, seen only at its tip by a boundary ray, left
+#: two leaves at 2^-5 of the plane holding 2.2e-7 of the volume each on charges of 2.5e-9).
 MASSPROPS_UNMODELLED_LEVELS = 8
 
 #: Edge probes (massprops.edge_probes): plane points this fraction of the diagonal beside
