@@ -1448,19 +1448,23 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 _rows_add(own, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
             else:
                 _rows_add(kids, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
-        if quad and ksel == 1:
-            # A kink's conic bends between the rays where nothing checks it (a thin
-            # ellipse's end: session 15's exact-solid hunt, a hemisphere whose base the
+        if quad:
+            # A conic bends between the rays where nothing checks it, and a conic model
+            # that fits every ray to rounding leaves the rules nothing to disagree on
+            # (session 15: a kink at a thin ellipse's end, a hemisphere whose base the
             # rays graze, where coarse cells' conics left 8e-7 of a second moment on
-            # estimates of 5e-11): the value it gives is uncertain by at least its
-            # difference from the line model's (T0's plane fits)
+            # estimates of 5e-11; a reviewer's half ellipsoid, whose fold is exactly a
+            # conic, converged with a structure no ray saw, 1.0e-6 of the volume on an
+            # estimate of 8.5e-8): the value it gives is uncertain by at least its
+            # difference from the line model's (a kink's T0 and a fold's l^2 as planes)
             cl = cn.copy()
-            cl[0, :] = 0.0
-            cl[0, :3] = cB[0] - cA[0]
+            if ksel == 1:
+                cl[0, :] = 0.0
+                cl[0, :3] = cB[0] - cA[0]
             line = np.zeros(10)
-            _model_integral(1, l, cl, nrm, a0, a1, b0, b1, gx, gw, line)
+            _model_integral(ksel, l, cl, nrm, a0, a1, b0, b1, gx, gw, line)
             for i in range(n_parent, r):
-                phi, g0, g1, g2 = _model_value(1, l, cl, nrm, ra[k, i], rb[k, i])
+                phi, g0, g1, g2 = _model_value(ksel, l, cl, nrm, ra[k, i], rb[k, i])
                 if phi != 0.0:
                     _rows_add(line, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
             for q in range(10):

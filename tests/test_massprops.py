@@ -1428,3 +1428,32 @@ def test_hunt_orientations_within_their_estimates(tmp_path, case):
     assert abs(s.volume - V) <= est["volume"]
     assert np.linalg.norm(np.asarray(s.center_of_mass) - R @ c) <= est["center_of_mass"]
     assert np.linalg.norm(np.asarray(s.inertia) - R @ I @ R.T) <= est["inertia"]
+
+
+def test_conic_fold_that_fits_every_ray_is_still_uncertain():
+    """A reviewer's half ellipsoid (semi-axes 2.708, 1.464, 0.059, rotated, cut through its
+    centre): its fold is exactly a conic, so the conic model fits the cell's 45 rays to
+    rounding and its rules agree to 1e-18, while a structure none of them sees (entering
+    the ellipsoid, leaving through the cut: 2.6e-6 of the cell's volume) leaves its value
+    5.2e-7 off the cell's moments (a 1600 x 1600 Gauss grid of rays, frozen in
+    tests/data/fold_cell_half_ellipsoid.npz).  The run had converged at 1e-6 with its
+    volume error 12x its estimate.  A model on a conic is charged its difference from the
+    line model's, which covers it."""
+    from solidray.massprops import _gauss, _singular_corrections
+    d = np.load(Path(__file__).parent / "data" / "fold_cell_half_ellipsoid.npz")
+    co, ck, unc, kind = _singular_corrections(
+        d["ra"][None], d["rb"][None], np.ascontiguousarray(d["T"][None]),
+        d["sig"][None].astype(np.int64), d["nc"][None].astype(np.int64),
+        d["faces"][None].astype(np.int64), d["w"][None], d["rect"][None], 9,
+        *_gauss(tolerances.MASSPROPS_MODEL_GAUSS), tolerances.MASSPROPS_MODEL_DET_MIN,
+        tolerances.MASSPROPS_MODEL_PIVOT_MIN)
+    assert kind[0] == 2
+    T, w, ra, rb = d["T"], d["w"], d["ra"], d["rb"]
+    rows = np.stack([T[:, 0], ra * T[:, 0], rb * T[:, 0], T[:, 1], ra * ra * T[:, 0],
+                     rb * rb * T[:, 0], T[:, 2], ra * rb * T[:, 0], ra * T[:, 1],
+                     rb * T[:, 1]], axis=1)
+    base = w[:, None] * rows
+    own = base[:9].sum(axis=0) + co[0]
+    kids = base[9:].sum(axis=0) + ck[0]
+    est = tolerances.MASSPROPS_CHILD_ERROR_FACTOR * np.abs(own - kids) + unc[0]
+    assert np.all(np.abs(kids - d["ref"]) <= est)
