@@ -1208,7 +1208,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     corr_own, corr_kids : (m, 10) float
     unc : (m, 10) float
         The model's own uncertainty: how much its integral changes when L moves by the
-        fits' largest residual near L = 0 (the band no ray samples).
+        fits' largest residual near L = 0 (the band no ray samples), and for a model on a
+        conic at least how far its value lies from the line model's.
     kind : (m,) int
         0 none, 1 kink, 2 fold.
     """
