@@ -463,9 +463,9 @@ MASSPROPS_CAST_BLOCK = 8192
 #: Gauss-Legendre points per direction when integrating a cell's kink or fold model (no
 #: rays: the model is a formula).  8 points integrate the kink model's polynomial pieces
 #: exactly and a fold's on a line, after the square-root substitutions, to ~1e-12
-#: relative; a fold on a conic (massprops._fold_integral, per segment of its graded cut)
-#: to 1e-13 .. 1e-9 of the cell's largest moment
-#: (``test_fold_integral_against_its_subdivision_and_brute_force``).
+#: relative; a model on a conic (massprops._conic_integral, per segment of its graded
+#: cut) to 1e-13 .. 1e-9 of the cell's largest moment
+#: (``test_conic_integral_against_its_subdivision_and_brute_force``).
 MASSPROPS_MODEL_GAUSS = 8
 
 #: A cell's kink/fold model is refused (the cell is left to subdivision) when the rays a
@@ -474,16 +474,18 @@ MASSPROPS_MODEL_GAUSS = 8
 #: ~0.1; rays on one row or column give 0.
 MASSPROPS_MODEL_DET_MIN = 1e-4
 
-#: A kink model's quadratic (T1) and cubic (T2) fit of one side's rays falls back to one
-#: degree less, then to the plane, when the rays do not pin it down: a Cholesky pivot of
+#: A kink or fold model's quadratic or cubic fit (massprops._fit_poly: a kink's T0, T1, T2,
+#: a fold's squared pair length and means) of one side's rays falls back to one degree
+#: less, then to the plane, when the rays do not pin it down: a Cholesky pivot of
 #: its normal matrix, scaled to a unit diagonal, below this.  On a cell's 45 rays (its own
 #: 3 x 3 Gauss points and its children's): all of them 0.44 (quadratic) and 0.099
 #: (cubic); the half x > 0, 21 rays, 0.018 and 2.6e-4; the third x > 0.3, 15 rays,
 #: 4.3e-4 (quadratic; the cubic is singular: 3 columns); a corner x + y > 0.8, 7 rays,
 #: too few for either.  The rays are exact to Newton's residual, so a pivot of 1e-4
 #: (coefficients at most ~100x the data's noise) costs nothing; at 1e-3 a half-cell's T2
-#: got only a quadratic, and ``python bench/massprops.py`` (session 15) cast 174,582
-#: rays for shelled_box at 1e-4 against 221,084 at 1e-3 (est/err 6.2 and 5.5).
+#: got only a quadratic: ``python bench/massprops.py shelled_box`` (session 15, before the
+#: conic models, which do not change this model's rays) cast 174,582 rays with this at
+#: 1e-4 and 221,084 with it set to 1e-3 (est/err 6.2 and 5.5).
 MASSPROPS_MODEL_PIVOT_MIN = 1e-4
 
 #: Crossings per ray kept for the kink/fold models' face comparison (a work limit, not a
