@@ -1596,3 +1596,76 @@ def test_footprints_hold_their_faces(name):
         assert missed > 0
     else:
         assert n_all == len(model.patches) * 16 and not (~on).any()
+
+
+def _edge_cell(R=10.0, n=4000, keep=None):
+    """A cell [2, 4] x [1, 2] of a plane, the conic lq = (x + R)^2 + y^2 - R^2 in its
+    coordinates (a circle through the cell's centre, a graph in it for R >= 4) and that
+    circle as a polyline of ``n`` segments in plane coordinates (those ``keep`` keeps)."""
+    from solidray.massprops import _footprint_index
+    rect = np.array([2.0, 4.0, 1.0, 2.0])
+    ac, bc, ha, hb = 3.0, 1.5, 1.0, 0.5
+    lq = np.zeros(10)
+    lq[[1, 3, 5]] = [2.0 * R, 1.0, 1.0]
+    th = np.linspace(-math.pi, math.pi, n + 1)
+    x, y = -R + R * np.cos(th), R * np.sin(th)
+    P = np.column_stack([ac + ha * x, bc + hb * y])
+    seg = np.column_stack([P[:-1], P[1:]])
+    if keep is not None:
+        seg = seg[keep(seg)]
+    fr = SimpleNamespace(lo=np.array([-30.0, -10.0]), hi=np.array([30.0, 10.0]))
+    box = np.column_stack([seg[:, [0, 2]].min(1), seg[:, [0, 2]].max(1),
+                           seg[:, [1, 3]].min(1), seg[:, [1, 3]].max(1)])
+    ix = _footprint_index(box, np.zeros(len(seg), np.int64), fr)
+    return lq, rect, seg, ix
+
+
+def _brute_edge_lq(lq, rect, seg, m=200):
+    """The largest |lq| on the segments' parts in the cell, by sampling m points on each."""
+    ac, bc = 0.5 * (rect[0] + rect[1]), 0.5 * (rect[2] + rect[3])
+    ha, hb = 0.5 * (rect[1] - rect[0]), 0.5 * (rect[3] - rect[2])
+    s = np.linspace(0.0, 1.0, m)
+    a = seg[:, 0:1] + s * (seg[:, 2:3] - seg[:, 0:1])
+    b = seg[:, 1:2] + s * (seg[:, 3:4] - seg[:, 1:2])
+    x, y = (a - ac) / ha, (b - bc) / hb
+    inside = (np.abs(x) <= 1.0) & (np.abs(y) <= 1.0)
+    L = lq[0] + lq[1] * x + lq[2] * y + lq[3] * x * x + lq[4] * x * y + lq[5] * y * y
+    return np.abs(L[inside]).max() if inside.any() else None
+
+
+@pytest.mark.parametrize("delta", [0.0, 1e-6])
+def test_edge_band_of_an_edge_on_its_conic(delta):
+    """:func:`_edge_band` of a circle's polyline against the circle's conic: at least the
+    largest |lq| on the pieces in the cell (sampled here), plus the segments' own
+    uncertainty through lq's gradient, and not much more."""
+    from solidray.massprops import _edge_band
+    lq, rect, seg, ix = _edge_cell()
+    d = np.full(len(seg), delta)
+    e = _edge_band(lq, rect, seg, ix[2], ix[3], ix[4], ix[5], ix[6], ix[7], d)
+    want = _brute_edge_lq(lq, rect, seg)
+    grad = (math.hypot(lq[1], lq[2]) + 2.0 * math.sqrt(2.0) * 2.0) / 0.5
+    assert want > 0.0
+    assert want <= e <= 1.01 * want + delta * grad + 1e-12
+
+
+def test_edge_band_refuses_edges_that_do_not_follow_the_conic():
+    """Unconfirmed (-1): the circle's pieces above the cell's middle removed (they no
+    longer cover the conic's extent), no edge in the cell at all, or a conic that is not
+    a graph; an unrelated segment across the cell makes the band as wide as it is off."""
+    from solidray.massprops import _edge_band
+    lq, rect, seg, ix = _edge_cell(keep=lambda sg: (sg[:, 1] < 1.5) | (sg[:, 3] < 1.5)
+                                   | (np.abs(sg[:, 0] - 3.0) > 2.0))
+    assert _edge_band(lq, rect, seg, *ix[2:], np.zeros(len(seg))) == -1.0
+    lq, rect, seg, ix = _edge_cell(keep=lambda sg: np.abs(sg[:, 0] - 3.0) > 2.0)
+    assert _edge_band(lq, rect, seg, *ix[2:], np.zeros(len(seg))) == -1.0
+    lq, rect, seg, ix = _edge_cell(R=1.0)
+    assert _edge_band(lq, rect, seg, *ix[2:], np.zeros(len(seg))) == -1.0
+    lq, rect, seg, ix = _edge_cell()
+    from solidray.massprops import _footprint_index
+    extra = np.vstack([seg, [[2.0, 1.2, 4.0, 1.9]]])
+    box = np.column_stack([extra[:, [0, 2]].min(1), extra[:, [0, 2]].max(1),
+                           extra[:, [1, 3]].min(1), extra[:, [1, 3]].max(1)])
+    fr = SimpleNamespace(lo=np.array([-30.0, -10.0]), hi=np.array([30.0, 10.0]))
+    ix2 = _footprint_index(box, np.zeros(len(extra), np.int64), fr)
+    e = _edge_band(lq, rect, extra, *ix2[2:], np.zeros(len(extra)))
+    assert e >= _brute_edge_lq(lq, rect, extra[-1:]) > 1.0
