@@ -284,8 +284,8 @@ def unmodelled_groups(names, tol, max_rays, threads):
         groups, smallest = collections.Counter(), collections.Counter()
         correct = _mp._singular_corrections
 
-        def counting(ra, rb, T, sig, nc, faces, *rest):
-            out = correct(ra, rb, T, sig, nc, faces, *rest)
+        def counting(ra, rb, T, sig, nc, faces, *rest, **kw):
+            out = correct(ra, rb, T, sig, nc, faces, *rest, **kw)
             for k in np.flatnonzero(out[3] == 0):
                 u, c = np.unique(sig[k], return_counts=True)
                 groups[-1 if (u == -1).any() else len(u)] += 1
