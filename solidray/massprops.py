@@ -48,13 +48,11 @@ the two measures what the model leaves.  A model is used only if its line separa
 two groups' rays exactly and every fit is well posed; its own uncertainty (its integral's
 change when its line moves by the fits' largest residual: the band no ray samples) is
 added to the estimate.  A model on a conic is also charged its difference from the line
-model's, for what no ray checks between them: a kink's conic bends, and a fold's may be
-ended by a face none of the cell's rays crosses (the cut of a half ellipsoid).  Two
-pieces of the solid's geometry lift that charge where they can: a fold is charged only
-where the footprint of such a face reaches the cell (:func:`footprints`,
-:func:`_unseen_faces`), and a kink at most the band in which the solid's projected edges
-place it, where they follow its conic (:func:`edge_segments`, :func:`_edge_band`).
-Cells the models do not fit (three groups, a thin group) are left
+model's, for what no ray checks between them: a kink's conic bends and its fits are
+extrapolated across it, and a fold's may be ended by a face none of the cell's rays
+crosses (the cut of a half ellipsoid).  A fold is charged only where the footprint of
+such a face reaches the cell (:func:`footprints`, :func:`_unseen_faces`).  Cells the
+models do not fit (three groups, a thin group) are left
 to subdivision: split regardless while larger than ``2**-MASSPROPS_UNMODELLED_LEVELS``
 of the plane and their whole content (area x the box's chord) exceeds the volume's
 tolerance, since their parent-children difference can agree by accident.
@@ -1102,130 +1100,6 @@ def _graph_conic(lq):
     return abs(lq[3]) + abs(lq[4]) + abs(lq[5]) <= 0.25 * g
 
 
-@njit(cache=True, nogil=True)
-def _edge_band(lq, rect, seg, start, items, lo, size, nbx, nby, delta):
-    """How far from the conic ``lq = 0`` (cell coordinates of ``rect``) the solid's
-    projected edges in the cell lie, in units of lq; -1 if they do not follow it.
-
-    ``seg`` (m, 4) are the edges' segments (a0, b0, a1, b1; :func:`edge_segments`, each
-    known to ``delta`` (m,) in the plane), binned as :func:`_footprint_index` bins boxes.  The conic
-    must be a graph (:func:`_graph_conic`): along its linear gradient g, lq rises with
-    slope at least |g| - 2 sqrt(2) M (M its quadratic coefficients' magnitudes), so it is
-    one curve crossing the cell, whose extent across g is that of its crossings of the
-    cell's sides.  The edges follow it when every segment's piece in the cell has |lq|
-    at most e, the value returned, and their pieces cover that extent (gaps of less than
-    4 e / slope: where the edge leaves the cell beside the conic's crossing).  Then the
-    edge, which is where the rays' faces change, lies in the band |lq| <= e; pieces of
-    an edge that does not follow the conic (a seam, a second edge) leave it unconfirmed.
-    """
-    a0, a1, b0, b1 = rect[0], rect[1], rect[2], rect[3]
-    ac, bc = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
-    ha, hb = 0.5 * (a1 - a0), 0.5 * (b1 - b0)
-    gx, gy = lq[1], lq[2]
-    g = math.sqrt(gx * gx + gy * gy)
-    quad = abs(lq[3]) + abs(lq[4]) + abs(lq[5])
-    slope = g - 2.0 * math.sqrt(2.0) * quad
-    if not slope > 0.0:
-        return -1.0
-    ux, uy = -gy / g, gx / g      # across g
-    # The conic's crossings of the four sides: its extent [w0, w1] across g
-    w0, w1 = np.inf, -np.inf
-    pos = np.zeros(4)
-    rad = np.zeros(4)
-    for side in range(4):
-        fixed = -1.0 if side % 2 == 0 else 1.0
-        if side < 2:   # x = fixed: lq = (c0 + c1 x + c3 x^2) + (c2 + c4 x) y + c5 y^2
-            A, B, C = lq[5], lq[2] + lq[4] * fixed, lq[0] + lq[1] * fixed + lq[3] * fixed ** 2
-        else:          # y = fixed
-            A, B, C = lq[3], lq[1] + lq[4] * fixed, lq[0] + lq[2] * fixed + lq[5] * fixed ** 2
-        nr = _roots2(A, B, C, pos, rad, 0)
-        for q in range(nr):
-            if rad[q] != 0.0 or not -1.0 <= pos[q] <= 1.0:
-                continue
-            x, y = (fixed, pos[q]) if side < 2 else (pos[q], fixed)
-            w = ux * x + uy * y
-            w0 = min(w0, w)
-            w1 = max(w1, w)
-    if not w0 < w1:
-        return -1.0
-    # The segments' pieces in the cell: |lq| on them, and their extents across g
-    i0 = min(max(int(np.floor((a0 - lo[0]) / size[0])), 0), nbx - 1)
-    i1 = min(max(int(np.floor((a1 - lo[0]) / size[0])), 0), nbx - 1)
-    j0 = min(max(int(np.floor((b0 - lo[1]) / size[1])), 0), nby - 1)
-    j1 = min(max(int(np.floor((b1 - lo[1]) / size[1])), 0), nby - 1)
-    grad = (g + 2.0 * math.sqrt(2.0) * quad) / min(ha, hb)
-    cap = 256
-    ivl = np.empty((cap, 2))
-    n = 0
-    e = 0.0
-    for i in range(i0, i1 + 1):
-        for j in range(j0, j1 + 1):
-            bn = i * nby + j
-            for t in range(start[bn], start[bn + 1]):
-                x = items[t]
-                # a segment listed in several bins counts once: in the first of them
-                # that the cell holds
-                si = min(max(int(np.floor((min(seg[x, 0], seg[x, 2]) - lo[0]) / size[0])),
-                             0), nbx - 1)
-                sj = min(max(int(np.floor((min(seg[x, 1], seg[x, 3]) - lo[1]) / size[1])),
-                             0), nby - 1)
-                if max(si, i0) != i or max(sj, j0) != j:
-                    continue
-                # Clip to the cell (Liang-Barsky), in cell coordinates
-                px, py = (seg[x, 0] - ac) / ha, (seg[x, 1] - bc) / hb
-                dx, dy = (seg[x, 2] - ac) / ha - px, (seg[x, 3] - bc) / hb - py
-                s0, s1 = 0.0, 1.0
-                empty = False
-                for pq in range(4):
-                    p_ = -dx if pq == 0 else dx if pq == 1 else -dy if pq == 2 else dy
-                    q_ = (px + 1.0 if pq == 0 else 1.0 - px if pq == 1 else
-                          py + 1.0 if pq == 2 else 1.0 - py)
-                    if p_ == 0.0:
-                        if q_ < 0.0:
-                            empty = True
-                    elif p_ < 0.0:
-                        s0 = max(s0, q_ / p_)
-                    else:
-                        s1 = min(s1, q_ / p_)
-                if empty or s0 > s1:
-                    continue
-                # lq along the piece: A s^2 + B s + C
-                C = _poly(lq, px, py)
-                B = (lq[1] * dx + lq[2] * dy + 2.0 * lq[3] * px * dx
-                     + lq[4] * (px * dy + py * dx) + 2.0 * lq[5] * py * dy)
-                A = lq[3] * dx * dx + lq[4] * dx * dy + lq[5] * dy * dy
-                # (and the segment's own uncertainty in the plane, through the largest
-                # gradient of lq in the cell: g + 2 sqrt(2) M per cell half-width)
-                ex = 0.0
-                for sv in (s0, s1):
-                    ex = max(ex, abs(A * sv * sv + B * sv + C))
-                if A != 0.0:
-                    sv = -B / (2.0 * A)
-                    if s0 < sv < s1:
-                        ex = max(ex, abs(A * sv * sv + B * sv + C))
-                e = max(e, ex + delta[x] * grad)
-                if n == cap:
-                    return -1.0
-                wa = ux * (px + s0 * dx) + uy * (py + s0 * dy)
-                wb = ux * (px + s1 * dx) + uy * (py + s1 * dy)
-                ivl[n, 0] = min(wa, wb)
-                ivl[n, 1] = max(wa, wb)
-                n += 1
-    if n == 0:
-        return -1.0
-    # Coverage of [w0, w1]
-    gap = 4.0 * e / slope
-    order = np.argsort(ivl[:n, 0])
-    reach = w0
-    for q in range(n):
-        if ivl[order[q], 0] > reach + gap:
-            return -1.0
-        reach = max(reach, ivl[order[q], 1])
-    if reach + gap < w1:
-        return -1.0
-    return e
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _two_groups(sig, k):
     """``(s0, s1, two)``: the signatures of cell k's rays ``sig[k]`` and whether there are
@@ -1286,7 +1160,7 @@ def _fit_planes(x, y, T, k, sel, det_min):
 
 @njit(cache=True, nogil=True)
 def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min,
-                          pivot_min, kink_conic=True, unseen=None, edges=None):
+                          pivot_min, kink_conic=True, unseen=None):
     """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
 
     A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
@@ -1337,12 +1211,6 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         Cells that a face none of their rays crosses may reach (:func:`_unseen_faces`);
         a fold on a conic is charged its difference from the line model only there.
         None: every cell (no footprints known).
-    edges : tuple, optional
-        The solid's projected edges, ``(seg, start, items, lo, size, nbx, nby, delta)``
-        (:func:`edge_segments` binned by :func:`_footprint_index`): a kink on a conic
-        that they follow (:func:`_edge_band`) is charged at most its shift by the band
-        they leave it (the fits' residual band or wider), where that is less than its
-        difference from the line model.
 
     Returns
     -------
@@ -1551,12 +1419,6 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 else:
                     rB = max(rB, resid[i])
         rho = rA + rB
-        # A kink on a conic lies on a projected edge: where the edges in the cell follow
-        # the conic, they place it, to the band they lie in
-        eb = -1.0
-        if quad and ksel == 1 and edges is not None:
-            eb = _edge_band(lq, rect[k], edges[0], edges[1], edges[2], edges[3], edges[4],
-                            edges[5], edges[6], edges[7])
         # to absolute plane coordinates: x = (a - ac) / ha
         l = np.empty(3)
         l[1] = ln[1] / ha
@@ -1612,8 +1474,7 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             # then uncertain by at least its difference from the line model's (a kink's
             # T0 and a fold's l^2 as planes).  A fold with no such face near (its rays
             # cross every face whose footprint reaches the cell) has no other surface
-            # to end it there.  A kink lies on an edge: where the solid's projected edges
-            # follow its conic (_edge_band, above), the band they leave it bounds it
+            # to end it there
             cl = cn.copy()
             if ksel == 1:
                 cl[0, :] = 0.0
@@ -1624,22 +1485,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 phi, g0, g1, g2 = _model_value(ksel, l, cl, nrm, ra[k, i], rb[k, i])
                 if phi != 0.0:
                     _rows_add(line, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
-            band = unc[k].copy()
             for q in range(10):
                 unc[k, q] = max(unc[k, q], abs(kids[q] - line[q]))
-            if eb > rho:
-                # Where the edges follow the kink's conic they bound where it lies: the
-                # band they leave it is a bound too, and the smaller of the two holds
-                for sh in (-1.0, 1.0):
-                    lqs = lq.copy()
-                    lqs[0] += sh * eb
-                    alt = np.zeros(10)
-                    _conic_integral(lqs, c, nrm, gx, gw, alt, False)
-                    for q in range(10):
-                        band[q] = max(band[q], abs(alt[q] - exact[q]))
-            if eb >= 0.0:
-                for q in range(10):
-                    unc[k, q] = min(unc[k, q], band[q])
         corr_own[k] = own
         corr_kids[k] = kids
         kind[k] = ksel
@@ -1986,7 +1833,7 @@ class _Corners:
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True, probes=None,
-                   footprints=None, edges=None) -> QuadratureResult:
+                   footprints=None) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -2022,11 +1869,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         surface, each with the face it belongs to (:func:`footprints`).  Without them
         every fold on a conic is charged its difference from the line model; with them,
         only those whose cell a face none of its rays crosses may reach.
-    edges : ((m, 4) float, (m,) float), optional
-        The solid's projected edges as segments ``a0, b0, a1, b1`` and how far they may
-        lie from the true ones (:func:`edge_segments`): a kink on a conic they follow is
-        charged the band they place it in; without them, or where they do not follow it,
-        its difference from the line model.
 
     Returns
     -------
@@ -2075,13 +1917,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         fb, ff = footprints
         foot = _footprint_index(np.asarray(fb, float).reshape(-1, 4),
                                 np.asarray(ff, np.int64).ravel(), frame)
-    edge_ix = None
-    if edges is not None and len(edges[0]):
-        es = np.ascontiguousarray(np.asarray(edges[0], float).reshape(-1, 4))
-        eb = np.column_stack([np.minimum(es[:, 0], es[:, 2]), np.maximum(es[:, 0], es[:, 2]),
-                              np.minimum(es[:, 1], es[:, 3]), np.maximum(es[:, 1], es[:, 3])])
-        ix = _footprint_index(eb, np.zeros(es.shape[0], np.int64), frame)
-        edge_ix = (es,) + ix[2:] + (np.ascontiguousarray(edges[1], float).ravel(),)
 
     corners = _Corners()
     top = max_level + 1
@@ -2233,7 +2068,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             if sel.size:
                 co, ck, un, model_kind[sel] = _correct(ray_l, sigf_l.rows, Tf_l.rows,
                                                        frontier[sel], kids[sel], gq, gqw,
-                                                       foot, edge_ix)
+                                                       foot)
                 counts["singular"] += sel.size
                 counts["kink"] += int((model_kind == 1).sum())
                 counts["fold"] += int((model_kind == 2).sum())
@@ -2447,95 +2282,6 @@ def _probe_differences(pT, vT, seen):
     return out
 
 
-def _face_points(cp, pm, idx, uv):
-    """(n, 3) float: face points ``uv`` (n, 2) in 3-D through the patch of the face's
-    patches ``idx`` holding each (a face's patches are a tensor grid in its (u, v), so two
-    sorted searches find it); None if one lies on none of them."""
-    from .bezier import patch_derivatives
-
-    box = pm[idx]
-    ug = np.unique(np.concatenate([box[:, 0], box[:, 1]]))
-    vg = np.unique(np.concatenate([box[:, 2], box[:, 3]]))
-    cell = np.full((ug.size, vg.size), -1, np.int64)
-    cell[np.searchsorted(ug, box[:, 0]), np.searchsorted(vg, box[:, 2])] = np.arange(
-        idx.size)
-    u, v = uv[:, 0], uv[:, 1]
-    i = np.clip(np.searchsorted(ug, u, side="right") - 1, 0, max(ug.size - 2, 0))
-    j = np.clip(np.searchsorted(vg, v, side="right") - 1, 0, max(vg.size - 2, 0))
-    k = cell[i, j]
-    if (k < 0).any():
-        return None
-    pk = box[k]
-    s_ = np.clip((u - pk[:, 0]) / np.where(pk[:, 1] > pk[:, 0], pk[:, 1] - pk[:, 0], 1.0),
-                 0.0, 1.0)
-    t_ = np.clip((v - pk[:, 2]) / np.where(pk[:, 3] > pk[:, 2], pk[:, 3] - pk[:, 2], 1.0),
-                 0.0, 1.0)
-    return patch_derivatives(cp, s_, t_, idx[k])[0]
-
-
-def edge_segments(source, patches: PatchSet, frame: RayFrame):
-    """The projections of a solid's edges on the plane, for :func:`integrate_rays`: where
-    its kinks lie.
-
-    A ray passes from one face to the next where the face's trim loop (a polyline in its
-    (u, v), :class:`solidray.cad_import.Face`) says, through the face's patches: so the
-    loops' vertices taken to 3-D and projected, joined by straight segments, are the
-    projected edges to within ``delta`` per segment: the trim band (``TRIM_BAND_FACTOR``
-    x the solid's edge band, ``Model.edge_bands``) plus the distance of the segment's
-    surface curve (its (u, v) chord through the patch) from its 3-D chord, largest of its
-    values at 1/2 and at 1/4 and 3/4 over 3/4 (a short arc's distance from its chord is
-    4 s (1 - s) of its largest).
-
-    Parameters
-    ----------
-    source : Model or PatchSet
-        A patch set without faces has no loops: none are returned.
-    patches : PatchSet
-        The solid's patches.
-    frame : RayFrame
-
-    Returns
-    -------
-    seg : (m, 4) float
-        ``a0, b0, a1, b1``.
-    delta : (m,) float
-    """
-    faces = getattr(source, "faces", None)
-    cp = patches.control_points
-    pm = patches.param_map
-    out, devs, bands = [], [], []
-    if faces:
-        pface = np.asarray(patches.face, np.int64)
-        e12 = frame.axes[:2].T
-        for f in np.unique(pface[pface >= 0]):
-            idx = np.flatnonzero(pface == f)
-            for lp in faces[f].loops:
-                lp = np.asarray(lp, float)
-                if lp.shape[0] < 2:
-                    continue
-                P = _face_points(cp, pm, idx, lp)
-                if P is None:
-                    continue
-                # each segment's surface curve against its chord at 1/4, 1/2, 3/4
-                # (a short arc's distance from its chord, 4 s (1 - s) of its largest)
-                dev = np.zeros(lp.shape[0] - 1)
-                for sv, wgt in ((0.25, 0.75), (0.5, 1.0), (0.75, 0.75)):
-                    Q = _face_points(cp, pm, idx, (1.0 - sv) * lp[:-1] + sv * lp[1:])
-                    if Q is None:
-                        dev[:] = np.inf
-                        break
-                    dev = np.maximum(dev, np.linalg.norm(
-                        Q - ((1.0 - sv) * P[:-1] + sv * P[1:]), axis=1) / wgt)
-                pr = (P - frame.center) @ e12
-                out.append(np.column_stack([pr[:-1], pr[1:]]))
-                devs.append(dev)
-                bands.append(np.full(dev.shape, float(source.edge_bands()[faces[f].solid])))
-    if not out:
-        return np.zeros((0, 4)), np.zeros(0)
-    return (np.concatenate(out),
-            np.concatenate(devs) + tolerances.TRIM_BAND_FACTOR * np.concatenate(bands))
-
-
 def edge_probes(source, patches: PatchSet, frame: RayFrame, tolerance: float):
     """Plane points ``(a, b)`` beside the projections of a solid's edges: where any feature
     of it begins.
@@ -2589,9 +2335,26 @@ def edge_probes(source, patches: PatchSet, frame: RayFrame, tolerance: float):
         spacing = _probe_spacing(frame, tolerance)
         pts = []
         for idx, lp in loops:
-            P = _face_points(cp, pm, idx, lp)
-            if P is not None:
-                pts.append(P)
+            # the loop's points in 3-D through the patch holding each (u, v): a face's
+            # patches are a tensor grid in its (u, v), so two sorted searches find it
+            box = pm[idx]
+            ug = np.unique(np.concatenate([box[:, 0], box[:, 1]]))
+            vg = np.unique(np.concatenate([box[:, 2], box[:, 3]]))
+            cell = np.full((ug.size, vg.size), -1, np.int64)
+            cell[np.searchsorted(ug, box[:, 0]), np.searchsorted(vg, box[:, 2])] = np.arange(
+                idx.size)
+            u, v = lp[:, 0], lp[:, 1]
+            i = np.clip(np.searchsorted(ug, u, side="right") - 1, 0, max(ug.size - 2, 0))
+            j = np.clip(np.searchsorted(vg, v, side="right") - 1, 0, max(vg.size - 2, 0))
+            k = cell[i, j]
+            if (k < 0).any():
+                continue
+            pk = box[k]
+            s_ = np.clip((u - pk[:, 0]) / np.where(pk[:, 1] > pk[:, 0], pk[:, 1] - pk[:, 0], 1.0),
+                         0.0, 1.0)
+            t_ = np.clip((v - pk[:, 2]) / np.where(pk[:, 3] > pk[:, 2], pk[:, 3] - pk[:, 2], 1.0),
+                         0.0, 1.0)
+            pts.append(patch_derivatives(cp, s_, t_, idx[k])[0])
         # Segments spread along each loop by 3-D length: one per probe spacing of its
         # projected length (at least MASSPROPS_PROBES_PER_LOOP), fewer everywhere where
         # that passes MASSPROPS_PROBES_MAX in all
@@ -3094,13 +2857,12 @@ def _unseen_faces(rect, faces, box, box_face, start, items, lo, size, nbx, nby):
     return out
 
 
-def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, edges=None):
+def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None):
     """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
     children ``kids`` (m, 4), from the per-ray data stored by ``evaluate`` (``ray_l``: per
     evaluation, a tuple of its cells' arrays; ``sigf`` (cells, r), ``Tf`` (cells, r, 3):
     every cell's ray signatures and sums; ``foot``: :func:`_footprint_index` of the
-    solid's patches, ``edges`` the binned edges of :func:`_singular_corrections`, or
-    None)."""
+    solid's patches, or None)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
     def where(idx):
@@ -3140,8 +2902,7 @@ def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, edges=None):
     return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
                                  nc.astype(np.int64, copy=False), fs, w, rect, npar, gx, gw,
                                  tolerances.MASSPROPS_MODEL_DET_MIN,
-                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN, unseen=unseen,
-                                 edges=edges)
+                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN, unseen=unseen)
 
 
 def _budget_ratio(Q, dm, frame: RayFrame, scale, tolerance, volume_only) -> float:
@@ -3769,8 +3530,7 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
                        probes=edge_probes(src, ps, frame, tolerance),
-                       footprints=footprints(src, ps, frame),
-                       edges=edge_segments(src, ps, frame))
+                       footprints=footprints(src, ps, frame))
     return frame, cast, fixed, q
 
 
