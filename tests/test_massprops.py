@@ -1396,18 +1396,27 @@ _HUNT_ROTATIONS = {
 }
 
 
-@pytest.mark.parametrize("case", ["box", "hemisphere"])
+@pytest.mark.parametrize("case", ["box", "hemisphere", "hemisphere_turned"])
 def test_hunt_orientations_within_their_estimates(tmp_path, case):
     """A 1 x 2 x 3 box (two leaves where a projected corner pokes in, seen only at its tip
     by a boundary ray, held 2.2e-7 of the volume each on hidden-structure charges of
     2.5e-9: now split like unmodelled leaves) and a unit hemisphere whose base the rays
     graze (83 degrees: its rim projects to a thin ellipse, where coarse cells' conic kinks
     left 8e-7 of a second moment on estimates of 5e-11: now charged their difference from
-    the line model).  Both reported converged with errors 2.4x-2.8x their estimates."""
+    the line model).  Both reported converged with errors 2.4x-2.8x their estimates.
+    ``hemisphere_turned``: the hemisphere turned 0.02 rad further about (1, 0.3, 0), where
+    session 16's lifting of the fold's line-model charge wherever no face its rays miss
+    reaches (tried, dropped) reported converged at 1e-6 with errors 1.2x-1.4x its
+    estimates (a reviewer's case: the conic folds of the dome fit the rays, not what lies
+    between them)."""
     import cadquery as cq
     from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
     from OCP.gp import gp_Trsf
-    R = np.array(_HUNT_ROTATIONS[case])
+    R = np.array(_HUNT_ROTATIONS[case.replace("_turned", "")])
+    if case == "hemisphere_turned":
+        axis = np.array([1.0, 0.3, 0.0]) / math.hypot(1.0, 0.3)
+        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        R = (np.eye(3) + math.sin(0.02) * K + (1 - math.cos(0.02)) * K @ K) @ R
     if case == "box":
         shape = cq.Solid.makeBox(1.0, 2.0, 3.0)
         V, c = 6.0, np.array([0.5, 1.0, 1.5])
@@ -1430,50 +1439,58 @@ def test_hunt_orientations_within_their_estimates(tmp_path, case):
     assert np.linalg.norm(np.asarray(s.inertia) - R @ I @ R.T) <= est["inertia"]
 
 
-def _reviewer_half_ellipsoid():
-    """The frame and the two faces' footprints of the reviewer's half ellipsoid (semi-axes
-    2.708, 1.464, 0.059 along the columns of a rotation, centre (0.7, -0.3, 0.2), cut
-    through the centre by the plane conjugate to ``nu``), as its analytic caster had them
-    (the frame of the ellipsoid's axis-aligned box).  Face 0 is the curved half, face 1
-    the cut: an ellipse, {c + Lm u : |u| <= 1, u . nu = 0}."""
-    axis = np.array([0.98342803, -0.16621585, -0.07239893])
-    axis /= np.linalg.norm(axis)
-    ang = 1.2681167059923668
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
-    Lm = R @ np.diag([2.708, 1.464, 0.059])
-    c = np.array([0.7, -0.3, 0.2])
-    nu = np.array([-0.94394648, 0.24776693, 0.2181206])
-    nu /= np.linalg.norm(nu)
-    h = np.sqrt(np.diag(Lm @ Lm.T))
-    corners = np.array([c + np.array([x, y, z]) * h for x in (-1, 1) for y in (-1, 1)
-                        for z in (-1, 1)])
-    fr = ray_frame(corners, DIRECTION)
-    box = []
-    for plane in (False, True):
-        row = []
-        for e in fr.axes[:2]:
-            g = Lm.T @ e
-            if plane:
-                g = g - (g @ nu) * nu
-            mid, half = e @ (c - fr.center), np.linalg.norm(g)
-            row += [mid - half, mid + half]
-        box.append(row)
-    return fr, np.array(box), np.array([0, 1])
+def test_grazed_flat_half_ellipsoid_within_its_estimate(tmp_path):
+    """A flat half ellipsoid (semi-axes 3, 1, 0.08, its planar base the GTrsf image of a
+    hemisphere's: an exact rim), rotated and moved, with the rays 0.02 off its base's
+    plane (|n.d| = 0.02): the silhouette is a thin ellipse, whose ends' conic folds are
+    fitted to the rays but not between them.  Session 16 tried lifting a fold's
+    line-model charge wherever no face its rays miss reaches its cell: this run's centre
+    and inertia errors were then 1.24x and 1.30x their estimates (a helper's exact-solid
+    hunt).  The run spends the 1M-ray budget (about 12 s)."""
+    import cadquery as cq
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_GTransform, BRepBuilderAPI_Transform
+    from OCP.gp import gp_GTrsf, gp_Mat, gp_Trsf
+    a, b, c = 3.0, 1.0, 0.08
+    hs = cq.Solid.makeSphere(1.0, angleDegrees1=0, angleDegrees2=90)
+    g = gp_GTrsf()
+    g.SetVectorialPart(gp_Mat(a, 0, 0, 0, b, 0, 0, 0, c))
+    half = BRepBuilderAPI_GTransform(hs.wrapped, g, True).Shape()
+    rng = np.random.default_rng(102)
+    Q, Rr = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = Q * np.sign(np.diag(Rr))
+    if np.linalg.det(R) < 0:
+        R[:, 0] = -R[:, 0]
+    t = np.random.default_rng(102).uniform(-50.0, 50.0, 3)
+    tr = gp_Trsf()
+    tr.SetValues(*R[0], t[0], *R[1], t[1], *R[2], t[2])
+    shape = cq.Shape.cast(BRepBuilderAPI_Transform(half, tr, True).Shape())
+    path = tmp_path / "half_ellipsoid.step"
+    cq.exporters.export(cq.Workplane().add(shape), str(path))
+    V = 2.0 * math.pi * a * b * c / 3.0
+    zc = 3.0 * c / 8.0
+    S = V / 5.0 * np.array([a * a, b * b, c * c])      # second moments about the centre
+    szz = S[2] - V * zc * zc
+    I = np.diag([S[1] + szz, S[0] + szz, S[0] + S[1]])
+    w = np.array([0.0129, -0.9995, 0.0]) / math.hypot(0.0129, 0.9995)
+    d = R @ (math.sqrt(1.0 - 0.02 ** 2) * w + np.array([0.0, 0.0, 0.02]))
+    mp = mass_properties(path, tolerance=1e-6, direction=d)
+    s_ = mp.solids[0]
+    est = s_.error_estimate
+    assert abs(s_.volume - V) <= est["volume"]
+    assert np.linalg.norm(np.asarray(s_.center_of_mass) - (R @ [0.0, 0.0, zc] + t)) <= \
+        est["center_of_mass"]
+    assert np.linalg.norm(np.asarray(s_.inertia) - R @ I @ R.T) <= est["inertia"]
 
 
-@pytest.mark.parametrize("unseen", [None, True, False])
-def test_conic_fold_that_fits_every_ray_is_still_uncertain(unseen):
+def test_conic_fold_that_fits_every_ray_is_still_uncertain():
     """A reviewer's half ellipsoid (semi-axes 2.708, 1.464, 0.059, rotated, cut through its
     centre): its fold is exactly a conic, so the conic model fits the cell's 45 rays to
     rounding and its rules agree to 1e-18, while a structure none of them sees (entering
     the ellipsoid, leaving through the cut: 2.6e-6 of the cell's volume) leaves its value
     5.2e-7 off the cell's moments (a 1600 x 1600 Gauss grid of rays, frozen in
     tests/data/fold_cell_half_ellipsoid.npz).  The run had converged at 1e-6 with its
-    volume error 12x its estimate.  A model on a conic whose cell a face none of its rays
-    crosses may reach (here the cut: ``unseen`` True, or None when no footprints are
-    known) is charged its difference from the line model's, which covers it; without
-    that charge (``unseen`` False: no such face) the estimate falls short."""
+    volume error 12x its estimate.  A model on a conic is charged its difference from the
+    line model's, which covers it."""
     from solidray.massprops import _gauss, _singular_corrections
     d = np.load(Path(__file__).parent / "data" / "fold_cell_half_ellipsoid.npz")
     co, ck, unc, kind = _singular_corrections(
@@ -1481,8 +1498,7 @@ def test_conic_fold_that_fits_every_ray_is_still_uncertain(unseen):
         d["sig"][None].astype(np.int64), d["nc"][None].astype(np.int64),
         d["faces"][None].astype(np.int64), d["w"][None], d["rect"][None], 9,
         *_gauss(tolerances.MASSPROPS_MODEL_GAUSS), tolerances.MASSPROPS_MODEL_DET_MIN,
-        tolerances.MASSPROPS_MODEL_PIVOT_MIN,
-        unseen=None if unseen is None else np.array([unseen]))
+        tolerances.MASSPROPS_MODEL_PIVOT_MIN)
     assert kind[0] == 2
     T, w, ra, rb = d["T"], d["w"], d["ra"], d["rb"]
     rows = np.stack([T[:, 0], ra * T[:, 0], rb * T[:, 0], T[:, 1], ra * ra * T[:, 0],
@@ -1492,107 +1508,4 @@ def test_conic_fold_that_fits_every_ray_is_still_uncertain(unseen):
     own = base[:9].sum(axis=0) + co[0]
     kids = base[9:].sum(axis=0) + ck[0]
     est = tolerances.MASSPROPS_CHILD_ERROR_FACTOR * np.abs(own - kids) + unc[0]
-    assert np.all(np.abs(kids - d["ref"]) <= est) == (unseen is not False)
-
-
-def test_footprints_find_the_face_a_fold_cell_misses():
-    """The reviewer's fold cell (tests/data/fold_cell_half_ellipsoid.npz): its rays cross
-    only the curved face 0, and the cut's footprint (face 1) reaches it, so
-    :func:`_unseen_faces` flags it; with face 1 counted as crossed, or its footprint
-    moved off the cell, it does not."""
-    from solidray.massprops import _footprint_index, _unseen_faces
-    d = np.load(Path(__file__).parent / "data" / "fold_cell_half_ellipsoid.npz")
-    fr, box, face = _reviewer_half_ellipsoid()
-    rect = d["rect"][None].astype(float)
-    faces = d["faces"][None].astype(np.int64)
-    assert set(faces[faces >= 0].tolist()) == {0}
-    a0, a1, b0, b1 = rect[0]
-    # both footprints meet the cell (the cut's reaches 0.584 of the cell's 0.578..0.612)
-    assert np.all(box[:, [0, 2]] < [a1, b1]) and np.all(box[:, [1, 3]] > [a0, b0])
-    assert _unseen_faces(rect, faces, *_footprint_index(box, face, fr))[0]
-    crossed = faces.copy()
-    crossed[0, 0, 1] = 1
-    assert not _unseen_faces(rect, crossed, *_footprint_index(box, face, fr))[0]
-    off = box.copy()
-    off[1, :2] = [a1 + 1e-3, a1 + 2e-3]
-    assert not _unseen_faces(rect, faces, *_footprint_index(off, face, fr))[0]
-
-
-def test_unseen_faces_against_brute_force():
-    """:func:`_unseen_faces` with its bins against a direct loop over every footprint,
-    on random cells, faces and boxes (boxes reaching past the plane and tiny ones)."""
-    from solidray.massprops import _footprint_index, _unseen_faces
-    rng = np.random.default_rng(7)
-    fr = ray_frame(rng.uniform(-1.0, 1.0, (5, 4, 4, 3)), DIRECTION)
-    lo, hi = fr.lo, fr.hi
-    nbox, ncell = 300, 500
-    c = rng.uniform(lo - 0.1, hi + 0.1, (nbox, 2))
-    half = (hi - lo) * 10.0 ** rng.uniform(-4.0, -0.5, (nbox, 2))
-    box = np.column_stack([c[:, 0] - half[:, 0], c[:, 0] + half[:, 0],
-                           c[:, 1] - half[:, 1], c[:, 1] + half[:, 1]])
-    face = rng.integers(0, 12, nbox)
-    cc = rng.uniform(lo, hi, (ncell, 2))
-    ch = (hi - lo) * 10.0 ** rng.uniform(-3.0, -1.0, (ncell, 2))
-    rect = np.column_stack([cc[:, 0] - ch[:, 0], cc[:, 0] + ch[:, 0],
-                            cc[:, 1] - ch[:, 1], cc[:, 1] + ch[:, 1]])
-    # each cell's rays cross a few of the 12 faces (a -1 ends a ray's list)
-    own = np.argsort(rng.uniform(size=(ncell, 12)), axis=1)[:, :3]
-    faces = np.take_along_axis(own, rng.integers(0, 3, (ncell, 45 * 4)), axis=1)
-    faces = faces.reshape(ncell, 45, 4)
-    faces[rng.uniform(size=faces.shape[:2]) < 0.5, 1:] = -1
-    got = _unseen_faces(rect, faces, *_footprint_index(box, face, fr))
-    want = np.zeros(ncell, bool)
-    for k in range(ncell):
-        seen = set()
-        for row in faces[k]:
-            for f in row:
-                if f < 0:
-                    break
-                seen.add(int(f))
-        meets = ((box[:, 0] <= rect[k, 1]) & (box[:, 1] >= rect[k, 0])
-                 & (box[:, 2] <= rect[k, 3]) & (box[:, 3] >= rect[k, 2]))
-        want[k] = any(int(f) not in seen for f in face[meets])
-    assert want.any() and not want.all()
-    assert np.array_equal(got, want)
-
-
-@pytest.mark.parametrize("name", ["torus", "box_with_holes"])
-def test_footprints_hold_their_faces(name):
-    """:func:`footprints` hold the projection of every point of each face that lies on
-    the face (Bernstein evaluation written here, 13 x 13 points per patch, kept where the
-    model's trim says so), in a box of that face; on the plate with holes, the trimmed
-    faces' sub-patches that hold none of the face are left out."""
-    from solidray.massprops import footprints
-    model = load_step(MODELS / f"{name}.step")
-    ps = model.patches
-    fr = ray_frame(ps.control_points, DIRECTION)
-    box, face = footprints(model, ps, fr)
-    n_all = len(box)
-    if name == "torus":     # one face of 6144 patches: a sample of them
-        ps = ps.subset(np.arange(0, len(ps), 41))
-        box, face = footprints(model, ps, fr)
-    s = np.linspace(0.0, 1.0, 13)
-    B = np.stack([(1 - s) ** 3, 3 * s * (1 - s) ** 2, 3 * s * s * (1 - s), s ** 3], axis=1)
-    pts = np.einsum("ui,vj,pijc->puvc", B, B, ps.control_points).reshape(len(ps), -1, 3)
-    pm = ps.param_map
-    S, T = np.meshgrid(s, s, indexing="ij")
-    u = pm[:, 0:1] + S.ravel()[None] * (pm[:, 1:2] - pm[:, 0:1])
-    v = pm[:, 2:3] + T.ravel()[None] * (pm[:, 3:4] - pm[:, 2:3])
-    pf = np.broadcast_to(ps.face[:, None], u.shape)
-    on = model.face_contains(pf.ravel(), u.ravel(), v.ravel()).reshape(u.shape)
-    loc = (pts - fr.center) @ fr.axes[:2].T
-
-    def held(f, q):
-        bx = box[face == f]
-        return ((q[:, None, 0] >= bx[None, :, 0]) & (q[:, None, 0] <= bx[None, :, 1])
-                & (q[:, None, 1] >= bx[None, :, 2])
-                & (q[:, None, 1] <= bx[None, :, 3])).any(axis=1)
-
-    missed = 0
-    for f in np.unique(pf):
-        assert held(f, loc[on & (pf == f)]).all(), f"face {f}"
-        missed += int((~held(f, loc[~on & (pf == f)])).sum())
-    if name == "box_with_holes":     # the plates' squares lose their holes' sub-patches
-        assert missed > 0
-    else:
-        assert n_all == len(model.patches) * 16 and not (~on).any()
+    assert np.all(np.abs(kids - d["ref"]) <= est)
