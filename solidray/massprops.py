@@ -915,6 +915,26 @@ def _roots2(A, B, C, pos, rad, n):
     return n + 2
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cut_points(pos, rad, n, out):
+    """Fill ``out`` with -1, the real roots among ``pos, rad`` (n,) that lie inside
+    (-1, 1), in increasing order, and 1; returns how many (:func:`_conic_integral`'s
+    pieces of [-1, 1])."""
+    out[0] = -1.0
+    k = 1
+    for i in range(n):
+        if rad[i] == 0.0 and -1.0 < pos[i] < 1.0:
+            # insertion: at most a handful of roots
+            j = k
+            while j > 1 and out[j - 1] > pos[i]:
+                out[j] = out[j - 1]
+                j -= 1
+            out[j] = pos[i]
+            k += 1
+    out[k] = 1.0
+    return k + 1
+
+
 @njit(cache=True, nogil=True)
 def _segments(lo, hi, pos, rad, n, seg):
     """Cut [lo, hi] for :func:`_conic_integral`: rows of ``seg`` (k, 3) are (start, end,
@@ -1012,16 +1032,8 @@ def _conic_integral(lq, c, nrm, gx, gw, out, root):
         orad[no] = 0.0
         no += 1
     # the real ones inside cut the outer range into pieces
-    bp = np.empty(no + 2)
-    bp[0] = -1.0
-    nb = 1
-    for i in range(no):
-        if orad[i] == 0.0 and -1.0 < opos[i] < 1.0:
-            bp[nb] = opos[i]
-            nb += 1
-    bp[nb] = 1.0
-    nb += 1
-    bs = np.sort(bp[:nb])
+    bs = np.empty(no + 2)
+    nb = _cut_points(opos, orad, no, bs)
     ng = gx.shape[0]
     oseg = np.empty((_FOLD_SEGMENTS, 3))
     iseg = np.empty((_FOLD_SEGMENTS, 3))
@@ -1039,16 +1051,7 @@ def _conic_integral(lq, c, nrm, gx, gw, out, root):
                 C = c0 + c1 * t + c2 * t * t
                 ni = _roots2(A, B, C, ipos, irad, 0)
                 # the inner intervals: [-1, 1] cut at the real roots inside
-                cut[0] = -1.0
-                nct = 1
-                for i in range(ni):
-                    if irad[i] == 0.0 and -1.0 < ipos[i] < 1.0:
-                        cut[nct] = ipos[i]
-                        nct += 1
-                if nct == 3 and cut[2] < cut[1]:
-                    cut[1], cut[2] = cut[2], cut[1]
-                cut[nct] = 1.0
-                nct += 1
+                nct = _cut_points(ipos, irad, ni, cut)
                 for iv in range(nct - 1):
                     s0, s1 = cut[iv], cut[iv + 1]
                     if s1 <= s0:
@@ -1988,6 +1991,12 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             f"{Q0[0]:.3g}, of a {box_volume:.3g} box): coincident faces, a sheet, or a "
             f"solid too thin for them, whose mass properties are not defined")
     scale = _moment_scales(Q0, frame, volume_only)
+
+    def could_matter(level):
+        """Whether a cell at ``level`` (array) could hold more than the volume's tolerance:
+        its whole content, area x the box's chord."""
+        return span[0] * span[1] / (nx * ny * 4.0 ** level) * chord > tolerance * scale[0]
+
     # What the budget terms known up front leave the quadrature (propagated like the
     # reported estimates), but never less than the floor share, of the tolerance or, where
     # those terms alone exceed it (a CAD model with gaps at its edges: the solid is not
@@ -2066,9 +2075,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         err = err + Ball[kids, 3].sum(axis=1)
         # (either only while its whole content, area x the box's chord, could still exceed
         # the volume's tolerance: a coarse tolerance does not need them)
-        content = span[0] * span[1] / (nx * ny * 4.0 ** L) * chord
-        force = (~same & (L + 1 < struct_level) & (content > tolerance * scale[0])) | (
-            bare & (L + 1 < bare_level) & (content > tolerance * scale[0]))
+        big = could_matter(L)
+        force = (~same & (L + 1 < struct_level) & big) | (bare & (L + 1 < bare_level) & big)
         # Child-corner rays that no value ray agrees with (fixed once the children are
         # cast; a leaf whose rays and corners all agree has none)
         phid = np.zeros(frontier.shape[0], bool)
@@ -2118,8 +2126,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # corner poking into a leaf, seen at its tip: session 15's exact-solid hunt, a
         # rotated box whose two such leaves held 2.2e-7 of the volume each on charges of
         # 2.5e-9)
-        hforce = hidden & (lv + 1 < bare_level) & (
-            span[0] * span[1] / (nx * ny * 4.0 ** lv) * chord > tolerance * scale[0])
+        hforce = hidden & (lv + 1 < bare_level) & could_matter(lv)
         force_now = leaf_force | hforce
         split = force_now & can
         if r_q <= q_share and not split.any():

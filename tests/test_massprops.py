@@ -392,7 +392,7 @@ def test_kink_model_on_a_curved_edge():
     assert kind == 1 and own < 1e-11 and kid < 1e-11
     kind, own, kid = _kink_errors(data, tolerances.MASSPROPS_MODEL_PIVOT_MIN,
                                   kink_conic=False, moments=t0_moments)
-    assert kind == 0 or min(own, kid) > 1e-5
+    assert kind == 1 and min(own, kid) > 1e-5
 
 
 def test_direction_is_generic():
