@@ -47,10 +47,20 @@ a conic), the rules integrate only ``f - g``: the value is
 the two measures what the model leaves.  A model is used only if its line separates the
 two groups' rays exactly and every fit is well posed; its own uncertainty (its integral's
 change when its line moves by the fits' largest residual: the band no ray samples) is
-added to the estimate.  Cells the models do not fit (three groups, a thin group) are left
+added to the estimate.  A model on a conic is also charged its difference from the line
+model's, for what no ray checks between them: a kink's conic bends and its fits are
+extrapolated across it, and a fold's may be ended by a face none of the cell's rays
+crosses (the cut of a half ellipsoid).  A fold is charged only where the footprint of
+such a face reaches the cell (:func:`footprints`, :func:`_unseen_faces`).  A kink whose
+side's rays cannot pin T0's curvature across its line (fewer than three rows across it,
+:func:`_across_pinned`) is not modelled unless every face that side crosses is a plane
+(:func:`_planar_side`).  Cells the models do not fit (three groups, a thin group) are left
 to subdivision: split regardless while larger than ``2**-MASSPROPS_UNMODELLED_LEVELS``
 of the plane and their whole content (area x the box's chord) exceeds the volume's
-tolerance, since their parent-children difference can agree by accident.
+tolerance, since their parent-children difference can agree by accident; and their
+estimate is at least 0.55 x the differences, in each child that sees more than one
+structure, between its 3 x 3 rule and its corners-and-centre rule (a second comparison
+on other points, which rarely agrees by the same accident).
 
 *Hidden structure* (:func:`_hidden_structure`).  A leaf whose value rays do not see a
 structure that one of its children's corner rays, or a finer neighbour's ray on its
@@ -750,6 +760,74 @@ def _fit_poly(x, y, v, sel, degree, pivot_min):
 
 
 @njit(cache=True, nogil=True)
+def _planar_side(faces, nc, k, i, face_planar):
+    """Whether every face that ray ``i`` of cell ``k`` crosses is a plane
+    (``face_planar`` (F,) bool by face index; None or a face below 0: unknown, False)."""
+    if face_planar is None:
+        return False
+    n = nc[k, i]
+    if n > faces.shape[2]:
+        return False
+    for j in range(n):
+        f = faces[k, i, j]
+        if f < 0 or f >= face_planar.shape[0] or not face_planar[f]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _across_pinned(x, y, sel, g1, g2, pivot_min):
+    """Whether the rows where ``sel`` is true pin down ``v ~ c0 + c1 x + c2 y + c3 s^2``,
+    ``s`` the coordinate along ``(g1, g2)`` (a line's normal): at least 8 rows and every
+    Cholesky pivot of the normal matrix, scaled to a unit diagonal, at least
+    ``pivot_min`` (as :func:`_fit_poly`).  False for a strip of rays fewer than three
+    rows wide across the line."""
+    gn = math.sqrt(g1 * g1 + g2 * g2)
+    if not gn > 0.0:
+        return False
+    u1, u2 = g1 / gn, g2 / gn
+    m = np.zeros((4, 4))
+    ph = np.zeros(4)
+    n = 0
+    for i in range(x.shape[0]):
+        if not sel[i]:
+            continue
+        n += 1
+        sv = u1 * x[i] + u2 * y[i]
+        ph[0] = 1.0
+        ph[1] = x[i]
+        ph[2] = y[i]
+        ph[3] = sv * sv
+        for a in range(4):
+            for b in range(a, 4):
+                m[a, b] += ph[a] * ph[b]
+    if n < 8:
+        return False
+    sc = np.zeros(4)
+    for a in range(4):
+        if m[a, a] <= 0.0:
+            return False
+        sc[a] = 1.0 / math.sqrt(m[a, a])
+    for a in range(4):
+        for b in range(a, 4):
+            m[a, b] *= sc[a] * sc[b]
+    for a in range(4):
+        d = m[a, a]
+        for k in range(a):
+            d -= m[k, a] * m[k, a]
+        if d < pivot_min:
+            return False
+        d = math.sqrt(d)
+        m[a, a] = d
+        for b in range(a + 1, 4):
+            e = m[a, b]
+            for k in range(a):
+                e -= m[k, a] * m[k, b]
+            m[a, b] = e / d
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _rows_add(out, w, a, b, g0, g1, g2):
     """out (10,) += w * the ten moment integrands of ray sums (g0, g1, g2) at (a, b)."""
     out[0] += w * g0
@@ -1158,7 +1236,7 @@ def _fit_planes(x, y, T, k, sel, det_min):
 
 @njit(cache=True, nogil=True)
 def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, det_min,
-                          pivot_min, kink_conic=True):
+                          pivot_min, kink_conic=True, unseen=None, face_planar=None):
     """Per cell, the corrections of its own rule and of its children's for a kink or a fold.
 
     A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
@@ -1205,6 +1283,10 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     kink_conic : bool
         Let a kink's T0 fits be quadratics (its L = 0 a conic); False keeps them planes
         (for side-by-side measurements).
+    unseen : (m,) bool, optional
+        Cells that a face none of their rays crosses may reach (:func:`_unseen_faces`);
+        a fold on a conic is charged its difference from the line model only there.
+        None: every cell (no footprints known).
 
     Returns
     -------
@@ -1310,6 +1392,22 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
             if kink_conic:
                 pA, okA = _fit_poly(x, y, T[k, :, 0], inA, 2, pivot_min)
                 pB, okB = _fit_poly(x, y, T[k, :, 0], inB, 2, pivot_min)
+            if kink_conic and not (okA and okB):
+                # A side whose rays cannot pin T0's curvature: its plane is extrapolated
+                # to the line unchecked (the flat half ellipsoid's rim, its base grazed:
+                # the entered side two rows of rays wide, T0 curved 300/unit across a
+                # cell, a row of kink cells each 4e-9 of the volume off on estimates of
+                # 1e-11).  Kept only where its rays span the line's normal thrice over
+                # (the curvature across the line pinned), so that the rules see it
+                # (or where every face its rays cross is a plane: T0 is then linear)
+                g1, g2 = cB[0, 1] - cA[0, 1], cB[0, 2] - cA[0, 2]
+                if not ((okA or _planar_side(faces, nc, k, ia if sa == s0 else ib,
+                                             face_planar)
+                         or _across_pinned(x, y, inA, g1, g2, pivot_min))
+                        and (okB or _planar_side(faces, nc, k, ib if sa == s0 else ia,
+                                                 face_planar)
+                             or _across_pinned(x, y, inB, g1, g2, pivot_min))):
+                    continue
             if okA and okB and _graph_conic(pB - pA):
                 quad = True
                 cn[0] = pB - pA
@@ -1452,15 +1550,23 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 _rows_add(own, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
             else:
                 _rows_add(kids, -w[k, i], ra[k, i], rb[k, i], g0, g1, g2)
-        if quad:
-            # A conic bends between the rays where nothing checks it, and a conic model
-            # that fits every ray to rounding leaves the rules nothing to disagree on
-            # (session 15: a kink at a thin ellipse's end, a hemisphere whose base the
-            # rays graze, where coarse cells' conics left 8e-7 of a second moment on
-            # estimates of 5e-11; a reviewer's half ellipsoid, whose fold is exactly a
-            # conic, converged with a structure no ray saw, 1.0e-6 of the volume on an
-            # estimate of 8.5e-8): the value it gives is uncertain by at least its
-            # difference from the line model's (a kink's T0 and a fold's l^2 as planes)
+        # Is a face none of the cell's rays crosses within reach?
+        near = True
+        if unseen is not None:
+            near = unseen[k]
+        if quad and (ksel == 1 or near):
+            # A kink's conic bends between the rays where nothing checks it (session 15:
+            # a thin ellipse's end, a hemisphere whose base the rays graze, where coarse
+            # cells' conics left 8e-7 of a second moment on estimates of 5e-11); and a
+            # conic model that fits every ray to rounding leaves the rules nothing to
+            # disagree on, while a face none of them crosses may end the fold inside the
+            # cell (a reviewer's half ellipsoid, whose fold is exactly a conic, converged
+            # with a structure no ray saw, entering the ellipsoid and leaving through the
+            # cut: 1.0e-6 of the volume on an estimate of 8.5e-8).  The value it gives is
+            # then uncertain by at least its difference from the line model's (a kink's
+            # T0 and a fold's l^2 as planes).  A fold with no such face near (its rays
+            # cross every face whose footprint reaches the cell) has no other surface
+            # to end it there
             cl = cn.copy()
             if ksel == 1:
                 cl[0, :] = 0.0
@@ -1818,7 +1924,8 @@ class _Corners:
 
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
-                   fixed_errors=None, singular=True, probes=None) -> QuadratureResult:
+                   fixed_errors=None, singular=True, probes=None,
+                   footprints=None, face_planar=None) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -1849,6 +1956,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     probes : ((m,) float, (m,) float), optional
         Plane points beside the solid's edges (:func:`edge_probes`), cast once: a leaf
         holding one whose structure none of its value rays has is charged for it.
+    footprints : ((f, 4) float, (f,) int), optional
+        Boxes ``a0, a1, b0, b1`` on the plane that hold the projections of the solid's
+        surface, each with the face it belongs to (:func:`footprints`).  Without them
+        every fold on a conic is charged its difference from the line model; with them,
+        only those whose cell a face none of its rays crosses may reach.
 
     Returns
     -------
@@ -1891,6 +2003,12 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     counts = {"rays": 0, "inconsistent": 0, "repaired": 0, "singular": 0, "kink": 0, "fold": 0,
               "hidden": 0, "reasons": np.zeros(len(_REASONS), np.int64),
               "bad_area": 0.0, "plane_area": float(span[0] * span[1])}
+
+    foot = None
+    if footprints is not None:
+        fb, ff = footprints
+        foot = _footprint_index(np.asarray(fb, float).reshape(-1, 4),
+                                np.asarray(ff, np.int64).ravel(), frame)
 
     corners = _Corners()
     top = max_level + 1
@@ -1992,6 +2110,29 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             f"solid too thin for them, whose mass properties are not defined")
     scale = _moment_scales(Q0, frame, volume_only)
 
+    # The corners-and-centre rule on a cell: weights 1/12 of its area at each corner and
+    # 2/3 at its centre, exact to degree 3 (the Gauss rule's middle node is the centre)
+    # (an even rule has no centre node: then the Gauss difference alone)
+    mid = (n // 2) * n + n // 2 if n % 2 else -1
+    cw = np.array([1.0, 1.0, 1.0, 1.0, 8.0]) / 12.0
+
+    def corner_rule(cells):
+        """(k, 10) float: the corners-and-centre rule's moments on stored ``cells``."""
+        lv, ci, cj = lvl_l.rows[cells], ci_l.rows[cells], cj_l.rows[cells]
+        ha = span[0] / (nx * 2.0 ** lv)
+        hb = span[1] / (ny * 2.0 ** lv)
+        ox = np.array([0.0, 1.0, 0.0, 1.0, 0.5])
+        oy = np.array([0.0, 0.0, 1.0, 1.0, 0.5])
+        a = (frame.lo[0] + (ci[:, None] + ox[None]) * ha[:, None]).ravel()
+        b = (frame.lo[1] + (cj[:, None] + oy[None]) * hb[:, None]).ravel()
+        sh = (top - lv)[:, None]
+        keys = (((ci[:, None] + np.array([0, 1, 0, 1])[None]) << sh) * kmul
+                + ((cj[:, None] + np.array([0, 0, 1, 1])[None]) << sh))
+        T = np.concatenate([corners.T[corners.index(keys)],
+                            Tf_l.rows[cells][:, mid][:, None]], axis=1)
+        w = (np.outer(ha * hb, cw)).ravel()
+        return _cell_sums(a, b, np.ascontiguousarray(T.reshape(-1, 3)), w, 5, False)
+
     def could_matter(level):
         """Whether a cell at ``level`` (array) could hold more than the volume's tolerance:
         its whole content, area x the box's chord."""
@@ -2047,7 +2188,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             sel = np.flatnonzero(~same)
             if sel.size:
                 co, ck, un, model_kind[sel] = _correct(ray_l, sigf_l.rows, Tf_l.rows,
-                                                       frontier[sel], kids[sel], gq, gqw)
+                                                       frontier[sel], kids[sel], gq, gqw,
+                                                       foot, face_planar=face_planar)
                 counts["singular"] += sel.size
                 counts["kink"] += int((model_kind == 1).sum())
                 counts["fold"] += int((model_kind == 2).sum())
@@ -2066,6 +2208,18 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         nb = np.flatnonzero(bare)
         if nb.size:
             fc, kc = frontier[nb], kids[nb]
+            # A second, independent difference: the cell's corners and centre as a
+            # degree-3 rule against the same children's sum.  Over structure the 3 x 3
+            # rule can agree with the children by accident, and the greedy refinement
+            # keeps exactly such leaves (hemisphere grazed along its base: a leaf holding
+            # the rim's sliver, 2.4e-7 of the volume off on an estimate of 3.3e-10);
+            # two rules on different points rarely both do
+            if mid >= 0:
+                kf = kc.ravel()
+                mixed = ~(np.all(sigf_l.rows[kf] == sigf_l.rows[kf][:, :1], axis=1)
+                          & np.all(csig_l.rows[kf] == sigf_l.rows[kf][:, :1], axis=1))
+                d2 = np.abs(corner_rule(kf) - Q_l.rows[kf]) * mixed[:, None]
+                err[nb] = np.maximum(err[nb], child_factor * d2.reshape(nb.size, 4, 10).sum(axis=1))
             sg = np.concatenate([sigf_l.rows[fc], sigf_l.rows[kc].reshape(nb.size, -1)], axis=1)
             t0 = np.concatenate([Tf_l.rows[fc][:, :, 0],
                                  Tf_l.rows[kc][:, :, :, 0].reshape(nb.size, -1)], axis=1)
@@ -2569,11 +2723,277 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
     return hidden, charge
 
 
-def _correct(ray_l, sigf, Tf, cells, kids, gx, gw):
+def footprints(source, patches: PatchSet, frame: RayFrame):
+    """Boxes on the projection plane that hold the projection of a solid's surface, each
+    with its face, for :func:`integrate_rays`.
+
+    A patch lies in the convex hull of its control points, and so does each of its
+    ``_FOOT_SPLIT`` x ``_FOOT_SPLIT`` sub-patches (``_FOOT_SPLIT_FEW`` on a trimmed face of
+    few patches; Bernstein subdivision of the projected points: the projection is linear), so the projection of a sub-patch lies in the box of
+    its control points' projections, widened by ``MASSPROPS_FOOTPRINT_PAD_REL`` of the
+    diagonal for the projection's rounding.  On a trimmed face (``source.faces``) a
+    sub-patch whose (u, v) rectangle, widened by the face's trim band, neither meets a
+    loop segment's box nor has its centre on the face holds no point of the face and is
+    left out: the patches of a disc cover its whole square.
+
+    Parameters
+    ----------
+    source : Model or PatchSet
+        The solid as :func:`solidray.grouping.spans` takes it (its ``faces``, if any).
+    patches : PatchSet
+        The solid's patches; their ``face`` is what the caster reports (``_Cast.faces``).
+    frame : RayFrame
+
+    Returns
+    -------
+    box : (f, 4) float
+        ``a0, a1, b0, b1``.
+    face : (f,) int
+    """
+    cp = np.asarray(patches.control_points, float)
+    pface = np.asarray(patches.face, np.int64)
+    faces = getattr(source, "faces", None) or []
+    # Split finer the patches of trimmed faces of few patches (a disc's one square)
+    trimmed = {f for f in np.unique(pface[pface >= 0]) if not _untrimmed(faces[f])} \
+        if faces else set()
+    few = np.zeros(cp.shape[0], bool)
+    for f in trimmed:
+        rows = np.flatnonzero(pface == f)
+        few[rows] = rows.size <= _FOOT_FEW
+    loc = (cp - frame.center) @ frame.axes[:2].T        # (P, 4, 4, 2)
+    pad = tolerances.MASSPROPS_FOOTPRINT_PAD_REL * frame.diag
+    out_box, out_face = [], []
+    for n, sel in ((_FOOT_SPLIT, np.flatnonzero(~few)), (_FOOT_SPLIT_FEW, np.flatnonzero(few))):
+        if sel.size == 0:
+            continue
+        # Bernstein coefficients of a cubic on [k/n, (k+1)/n]: sub = M[k] @ coefficients
+        M = np.stack([_bernstein_subinterval(k / n, (k + 1) / n) for k in range(n)])
+        boxes = _sub_boxes(np.ascontiguousarray(loc[sel]), M, pad)
+        keep = np.ones((sel.size, n, n), bool)
+        for f in trimmed:
+            rows = np.flatnonzero(pface[sel] == f)
+            if rows.size:
+                keep[rows] = _on_face(source, faces[f], f, patches.param_map[sel[rows]], n)
+        out_box.append(boxes[keep].reshape(-1, 4))
+        out_face.append(np.broadcast_to(pface[sel][:, None, None], keep.shape)[keep])
+    return (np.concatenate(out_box) if out_box else np.zeros((0, 4)),
+            np.concatenate(out_face).astype(np.int64) if out_face else np.zeros(0, np.int64))
+
+
+def _untrimmed(face):
+    """Whether a face's one loop is its patches' whole (u, v) box (so every point of its
+    patches is on it)."""
+    loops = [np.asarray(x, float) for x in face.loops]
+    if len(loops) != 1:
+        return not loops
+    x = loops[0]
+    u0, u1, v0, v1 = (float(t) for t in face.uv_bounds)
+    area = abs(0.5 * float(np.sum(x[:-1, 0] * x[1:, 1] - x[1:, 0] * x[:-1, 1])))
+    return area >= (u1 - u0) * (v1 - v0)
+
+
+def _bernstein_subinterval(s0, s1):
+    """(4, 4) float: the cubic Bernstein coefficients of a cubic on [s0, s1] from those on
+    [0, 1] (blossoming: row i is the blossom at i copies of s1 and 3 - i of s0)."""
+    out = np.zeros((4, 4))
+    for i in range(4):
+        args = [s1] * i + [s0] * (3 - i)
+        # blossom of B_j at (x1, x2, x3): sum over the ways of choosing j of the x's
+        for j in range(4):
+            tot = 0.0
+            for mask in range(8):
+                if bin(mask).count("1") != j:
+                    continue
+                term = 1.0
+                for b in range(3):
+                    term *= args[b] if mask >> b & 1 else 1.0 - args[b]
+                tot += term
+            out[i, j] = tot
+    return out
+
+
+def _on_face(model, face, f, pm, n):
+    """(r, n, n) bool: which of the n x n sub-patches of the patches with parameter maps
+    ``pm`` (r, 4) of trimmed face ``f`` may hold a point of it: those whose (u, v)
+    rectangle, widened by the face's trim band, meets a loop segment's box or has its
+    centre on the face (a rectangle that no loop crosses is all on the face or all off
+    it)."""
+    loops = [np.asarray(x, float) for x in face.loops]
+    seg = np.concatenate([np.column_stack([x[:-1], x[1:]]) for x in loops])
+    r = pm.shape[0]
+    if r * n * n * seg.shape[0] > _FOOT_TEST_MAX:
+        return np.ones((r, n, n), bool)     # too many to test: all kept, only less tight
+    scale = np.asarray(face.uv_scale, float)
+    band = tolerances.TRIM_BAND_FACTOR * model._face_tolerances()[f]
+    bu = band / scale if np.all(scale > 0.0) else np.full(2, np.inf)
+    g = np.arange(n + 1) / n
+    a = pm[:, 0:1] + g[None] * (pm[:, 1:2] - pm[:, 0:1])      # (r, n + 1)
+    b = pm[:, 2:3] + g[None] * (pm[:, 3:4] - pm[:, 2:3])
+    ua, ub = np.minimum(a[:, :-1], a[:, 1:]), np.maximum(a[:, :-1], a[:, 1:])
+    va, vb = np.minimum(b[:, :-1], b[:, 1:]), np.maximum(b[:, :-1], b[:, 1:])
+    shape = (r, n, n)
+    rect = np.stack([np.broadcast_to(ua[:, :, None] - bu[0], shape),
+                     np.broadcast_to(ub[:, :, None] + bu[0], shape),
+                     np.broadcast_to(va[:, None, :] - bu[1], shape),
+                     np.broadcast_to(vb[:, None, :] + bu[1], shape)], axis=-1)
+    meets = _rects_meet_segments(np.ascontiguousarray(rect.reshape(-1, 4)),
+                                 np.ascontiguousarray(seg))
+    cu = np.broadcast_to(0.5 * (ua + ub)[:, :, None], shape).ravel()
+    cv = np.broadcast_to(0.5 * (va + vb)[:, None, :], shape).ravel()
+    inside = model.face_contains(np.full(cu.size, f), cu, cv)
+    return (meets | inside).reshape(shape)
+
+
+@njit(cache=True, nogil=True)
+def _sub_boxes(loc, M, pad):
+    """(p, n, n, 4) float: boxes a0, a1, b0, b1 of the n x n sub-patches of patches with
+    projected control points ``loc`` (p, 4, 4, 2), their Bernstein coefficients being
+    ``M[a] @ loc[p, :, :, c] @ M[b]^T`` (``M`` (n, 4, 4)), widened by ``pad``."""
+    p = loc.shape[0]
+    n = M.shape[0]
+    out = np.empty((p, n, n, 4))
+    t = np.empty((4, 4, 2))
+    for q in range(p):
+        for a in range(n):
+            # The net on sub-interval a in u: t[i, j] = sum_k M[a, i, k] loc[q, k, j]
+            t[:] = 0.0
+            for i in range(4):
+                for k in range(4):
+                    w = M[a, i, k]
+                    for j in range(4):
+                        t[i, j, 0] += w * loc[q, k, j, 0]
+                        t[i, j, 1] += w * loc[q, k, j, 1]
+            for b in range(n):
+                lo0, hi0, lo1, hi1 = np.inf, -np.inf, np.inf, -np.inf
+                for i in range(4):
+                    for jj in range(4):
+                        x = 0.0
+                        y = 0.0
+                        for j in range(4):
+                            w = M[b, jj, j]
+                            x += w * t[i, j, 0]
+                            y += w * t[i, j, 1]
+                        lo0 = min(lo0, x)
+                        hi0 = max(hi0, x)
+                        lo1 = min(lo1, y)
+                        hi1 = max(hi1, y)
+                out[q, a, b, 0] = lo0 - pad
+                out[q, a, b, 1] = hi0 + pad
+                out[q, a, b, 2] = lo1 - pad
+                out[q, a, b, 3] = hi1 + pad
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rects_meet_segments(rect, seg):
+    """(n,) bool: whether rectangle k (u0, u1, v0, v1) meets the box of some segment
+    (ua, va, ub, vb)."""
+    out = np.zeros(rect.shape[0], np.bool_)
+    for k in range(rect.shape[0]):
+        for j in range(seg.shape[0]):
+            if (min(seg[j, 0], seg[j, 2]) <= rect[k, 1]
+                    and max(seg[j, 0], seg[j, 2]) >= rect[k, 0]
+                    and min(seg[j, 1], seg[j, 3]) <= rect[k, 3]
+                    and max(seg[j, 1], seg[j, 3]) >= rect[k, 2]):
+                out[k] = True
+                break
+    return out
+
+
+#: :func:`footprints`: sub-patches per patch side; the same for the patches of a trimmed
+#: face of at most _FOOT_FEW patches (a disc is one square); the most (sub-patch, loop segment) pairs tested on one face (beyond, all are kept)
+_FOOT_SPLIT = 4
+_FOOT_SPLIT_FEW = 16
+_FOOT_FEW = 4
+_FOOT_TEST_MAX = 20_000_000
+
+
+def _footprint_index(box, face, frame: RayFrame, bins=64):
+    """Footprints binned on a ``bins`` x ``bins`` grid of the projection rectangle:
+    ``(box, face, start (G + 1,), items, lo (2,), size (2,), nbx, nby)``, the boxes of bin
+    ``i * nby + j`` being ``items[start[bn]:start[bn + 1]]`` (for :func:`_unseen_faces`)."""
+    lo = np.asarray(frame.lo, float)
+    size = (np.asarray(frame.hi, float) - lo) / bins
+    i0 = np.clip(np.floor((box[:, 0] - lo[0]) / size[0]), 0, bins - 1).astype(np.int64)
+    i1 = np.clip(np.floor((box[:, 1] - lo[0]) / size[0]), 0, bins - 1).astype(np.int64)
+    j0 = np.clip(np.floor((box[:, 2] - lo[1]) / size[1]), 0, bins - 1).astype(np.int64)
+    j1 = np.clip(np.floor((box[:, 3] - lo[1]) / size[1]), 0, bins - 1).astype(np.int64)
+    ni, nj = i1 - i0 + 1, j1 - j0 + 1
+    cnt = ni * nj
+    owner = np.repeat(np.arange(box.shape[0]), cnt)
+    r = np.arange(owner.shape[0]) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    bn = (i0[owner] + r // nj[owner]) * bins + (j0[owner] + r % nj[owner])
+    order = np.argsort(bn, kind="stable")
+    start = np.searchsorted(bn[order], np.arange(bins * bins + 1))
+    return (np.ascontiguousarray(box), np.ascontiguousarray(face, np.int64),
+            start.astype(np.int64), owner[order].astype(np.int64), lo, size, bins, bins)
+
+
+@njit(cache=True, nogil=True)
+def _unseen_faces(rect, faces, box, box_face, start, items, lo, size, nbx, nby):
+    """(m,) bool: whether a footprint of a face that none of cell k's rays crosses meets
+    the cell ``rect[k]`` (a0, a1, b0, b1).
+
+    ``faces (m, r, c)``: the faces the cell's rays cross, -1 padded (a ray with more than
+    c crossings lists its first c: a face it crosses later counts as unseen); the
+    footprints as :func:`_footprint_index` bins them.
+    """
+    m, r, c = faces.shape
+    out = np.zeros(m, np.bool_)
+    seen = np.empty(r * c, np.int64)
+    for k in range(m):
+        # The faces the cell's rays cross
+        ns = 0
+        for i in range(r):
+            for j in range(c):
+                f = faces[k, i, j]
+                if f < 0:
+                    break
+                new = True
+                for e in range(ns):
+                    if seen[e] == f:
+                        new = False
+                        break
+                if new:
+                    seen[ns] = f
+                    ns += 1
+        a0, a1, b0, b1 = rect[k, 0], rect[k, 1], rect[k, 2], rect[k, 3]
+        i0 = min(max(int(np.floor((a0 - lo[0]) / size[0])), 0), nbx - 1)
+        i1 = min(max(int(np.floor((a1 - lo[0]) / size[0])), 0), nbx - 1)
+        j0 = min(max(int(np.floor((b0 - lo[1]) / size[1])), 0), nby - 1)
+        j1 = min(max(int(np.floor((b1 - lo[1]) / size[1])), 0), nby - 1)
+        found = False
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                bn = i * nby + j
+                for e in range(start[bn], start[bn + 1]):
+                    x = items[e]
+                    if (box[x, 0] > a1 or box[x, 1] < a0 or box[x, 2] > b1
+                            or box[x, 3] < b0):
+                        continue
+                    f = box_face[x]
+                    hit = False
+                    for q in range(ns):
+                        if seen[q] == f:
+                            hit = True
+                            break
+                    if not hit:
+                        found = True
+                        break
+                if found:
+                    break
+            if found:
+                break
+        out[k] = found
+    return out
+
+
+def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, face_planar=None):
     """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
     children ``kids`` (m, 4), from the per-ray data stored by ``evaluate`` (``ray_l``: per
     evaluation, a tuple of its cells' arrays; ``sigf`` (cells, r), ``Tf`` (cells, r, 3):
-    every cell's ray signatures and sums)."""
+    every cell's ray signatures and sums; ``foot``: :func:`_footprint_index` of the
+    solid's patches, or None)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
     def where(idx):
@@ -2608,11 +3028,13 @@ def _correct(ray_l, sigf, Tf, cells, kids, gx, gw):
     sig = own_and_kids(sigf[cells], sigf[kid_idx])
     rect = np.ascontiguousarray(gather(cells, at_cells, 5))
     npar = ray_l[0][0].shape[1]
+    fs = fs.astype(np.int64, copy=False)
+    unseen = None if foot is None else _unseen_faces(rect, fs, *foot)
     return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
-                                 nc.astype(np.int64, copy=False),
-                                 fs.astype(np.int64, copy=False), w, rect, npar, gx, gw,
+                                 nc.astype(np.int64, copy=False), fs, w, rect, npar, gx, gw,
                                  tolerances.MASSPROPS_MODEL_DET_MIN,
-                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN)
+                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN, unseen=unseen,
+                                 face_planar=face_planar)
 
 
 def _budget_ratio(Q, dm, frame: RayFrame, scale, tolerance, volume_only) -> float:
@@ -3221,6 +3643,14 @@ def _check_scale(ps: PatchSet) -> None:
                          f"coordinates up to {hi:.3g} (2**96); move or scale the model")
 
 
+def _planar_faces(source):
+    """(F,) bool: which of ``source.faces`` (a Model's) are planes; None without faces."""
+    faces = getattr(source, "faces", None)
+    if not faces:
+        return None
+    return np.array([f.surface_type == "plane" for f in faces], bool)
+
+
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                       volume_only=False, max_rays=None, progress=None, direction=None):
     """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
@@ -3239,7 +3669,8 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     fixed = {"fit": fit, "gaps": gaps}
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
-                       probes=edge_probes(src, ps, frame, tolerance))
+                       probes=edge_probes(src, ps, frame, tolerance),
+                       footprints=footprints(src, ps, frame), face_planar=_planar_faces(src))
     return frame, cast, fixed, q
 
 

@@ -315,6 +315,12 @@ MASSPROPS_EDGE_ON_GAIN = 0.1
 #: the diagonal, so that no ray runs exactly along the box's edge.
 MASSPROPS_PLANE_PAD_REL = 1e-9
 
+#: A patch's footprint on the projection plane (the box of its control points'
+#: projections, which holds the patch's) is widened by this fraction of the diagonal, for
+#: the projection's rounding (a few ulps of the coordinates): it decides only whether a
+#: face that a cell's rays miss may reach the cell (massprops.footprints).
+MASSPROPS_FOOTPRINT_PAD_REL = 1e-9
+
 #: Rays start this fraction of the diagonal before the solid's control-point box along the
 #: direction, so every origin is outside the solid (and its box) by a clear margin.
 MASSPROPS_START_REL = 1e-2

@@ -286,6 +286,56 @@ def test_fit_poly_recovers_cubics_and_refuses_thin_strips():
     assert not _fit_poly(col, y, v, np.ones(45, bool), 2, pivot)[1]
 
 
+def _cell_nodes():
+    """A cell's 45 value rays in cell coordinates [-1, 1]: its own 3 x 3 Gauss points, then
+    its four children's (the layout :func:`_singular_corrections` takes)."""
+    from solidray.massprops import _gauss
+    g = 2.0 * _gauss(3)[0] - 1.0
+    own = [(a, b) for a in g for b in g]
+    kids = [((a + 2 * i - 1) / 2, (b + 2 * j - 1) / 2) for i in (0, 1) for j in (0, 1)
+            for a in g for b in g]
+    x, y = np.array(own + kids).T
+    return x, y
+
+
+@pytest.mark.parametrize("normal", [(0.0, 1.0), (0.3, 1.0), (1.0, -0.2)])
+def test_across_pinned_needs_three_rows_across_the_line(normal):
+    """A kink side is checked for curvature across its line only where its rays stand in
+    three rows or more across it: the strip beyond a line near the cell's edge, two rows
+    of the children's Gauss points wide (the flat half ellipsoid's grazed rim), is
+    refused; the same strip widened to three rows, and the cell's other side, pass."""
+    from solidray.massprops import _across_pinned
+    x, y = _cell_nodes()
+    g1, g2 = normal
+    s = (g1 * x + g2 * y) / math.hypot(g1, g2)
+    pivot = tolerances.MASSPROPS_MODEL_PIVOT_MIN
+    rows = np.unique(np.round(s, 12))[::-1]          # distinct positions across the line
+    two = s >= rows[1] - 1e-12
+    three = s >= rows[2] - 1e-12
+    if g1 == 0.0:                                    # rows along the grid: exactly 2 and 3
+        assert np.unique(np.round(s[two], 12)).size == 2
+        assert not _across_pinned(x, y, two, g1, g2, pivot)
+        assert _across_pinned(x, y, three | (s > 0.3), g1, g2, pivot)
+    assert _across_pinned(x, y, s < 0.2, g1, g2, pivot)
+    assert not _across_pinned(x, y, s > 10.0, g1, g2, pivot)       # no rays at all
+    assert not _across_pinned(x, y, np.ones(45, bool), 0.0, 0.0, pivot)   # no line
+
+
+def test_planar_side_reads_every_face_crossed():
+    """:func:`_planar_side`: true only when every face the ray crosses is flagged planar
+    (unknown faces, -1 or beyond the flags, and rays with more crossings than stored are
+    not)."""
+    from solidray.massprops import _planar_side
+    faces = np.array([[[0, 2, -1], [0, 1, -1], [3, 2, -1], [0, 2, 2]]], np.int64)
+    nc = np.array([[2, 2, 2, 4]], np.int64)
+    flags = np.array([True, False, True])
+    assert _planar_side(faces, nc, 0, 0, flags)
+    assert not _planar_side(faces, nc, 0, 1, flags)      # face 1 is curved
+    assert not _planar_side(faces, nc, 0, 2, flags)      # face 3 is not known
+    assert not _planar_side(faces, nc, 0, 3, flags)      # 4 crossings, 3 stored
+    assert not _planar_side(faces, nc, 0, 0, None)
+
+
 def _kink_cell(exit1, exit2, cell=(0.1, 0.5, 0.2, 0.6)):
     """A cell's 45 rays (its own 3 x 3 Gauss points, then its children's) through a solid
     entered at t = 0 and left through face 1 or face 2, whichever is nearer (t =
@@ -1482,15 +1532,50 @@ def test_grazed_flat_half_ellipsoid_within_its_estimate(tmp_path):
     assert np.linalg.norm(np.asarray(s_.inertia) - R @ I @ R.T) <= est["inertia"]
 
 
-def test_conic_fold_that_fits_every_ray_is_still_uncertain():
+def _reviewer_half_ellipsoid():
+    """The frame and the two faces' footprints of the reviewer's half ellipsoid (semi-axes
+    2.708, 1.464, 0.059 along the columns of a rotation, centre (0.7, -0.3, 0.2), cut
+    through the centre by the plane conjugate to ``nu``), as its analytic caster had them
+    (the frame of the ellipsoid's axis-aligned box).  Face 0 is the curved half, face 1
+    the cut: an ellipse, {c + Lm u : |u| <= 1, u . nu = 0}."""
+    axis = np.array([0.98342803, -0.16621585, -0.07239893])
+    axis /= np.linalg.norm(axis)
+    ang = 1.2681167059923668
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+    Lm = R @ np.diag([2.708, 1.464, 0.059])
+    c = np.array([0.7, -0.3, 0.2])
+    nu = np.array([-0.94394648, 0.24776693, 0.2181206])
+    nu /= np.linalg.norm(nu)
+    h = np.sqrt(np.diag(Lm @ Lm.T))
+    corners = np.array([c + np.array([x, y, z]) * h for x in (-1, 1) for y in (-1, 1)
+                        for z in (-1, 1)])
+    fr = ray_frame(corners, DIRECTION)
+    box = []
+    for plane in (False, True):
+        row = []
+        for e in fr.axes[:2]:
+            g = Lm.T @ e
+            if plane:
+                g = g - (g @ nu) * nu
+            mid, half = e @ (c - fr.center), np.linalg.norm(g)
+            row += [mid - half, mid + half]
+        box.append(row)
+    return fr, np.array(box), np.array([0, 1])
+
+
+@pytest.mark.parametrize("unseen", [None, True, False])
+def test_conic_fold_that_fits_every_ray_is_still_uncertain(unseen):
     """A reviewer's half ellipsoid (semi-axes 2.708, 1.464, 0.059, rotated, cut through its
     centre): its fold is exactly a conic, so the conic model fits the cell's 45 rays to
     rounding and its rules agree to 1e-18, while a structure none of them sees (entering
     the ellipsoid, leaving through the cut: 2.6e-6 of the cell's volume) leaves its value
     5.2e-7 off the cell's moments (a 1600 x 1600 Gauss grid of rays, frozen in
     tests/data/fold_cell_half_ellipsoid.npz).  The run had converged at 1e-6 with its
-    volume error 12x its estimate.  A model on a conic is charged its difference from the
-    line model's, which covers it."""
+    volume error 12x its estimate.  A model on a conic whose cell a face none of its rays
+    crosses may reach (here the cut: ``unseen`` True, or None when no footprints are
+    known) is charged its difference from the line model's, which covers it; without
+    that charge (``unseen`` False: no such face) the estimate falls short."""
     from solidray.massprops import _gauss, _singular_corrections
     d = np.load(Path(__file__).parent / "data" / "fold_cell_half_ellipsoid.npz")
     co, ck, unc, kind = _singular_corrections(
@@ -1498,7 +1583,8 @@ def test_conic_fold_that_fits_every_ray_is_still_uncertain():
         d["sig"][None].astype(np.int64), d["nc"][None].astype(np.int64),
         d["faces"][None].astype(np.int64), d["w"][None], d["rect"][None], 9,
         *_gauss(tolerances.MASSPROPS_MODEL_GAUSS), tolerances.MASSPROPS_MODEL_DET_MIN,
-        tolerances.MASSPROPS_MODEL_PIVOT_MIN)
+        tolerances.MASSPROPS_MODEL_PIVOT_MIN,
+        unseen=None if unseen is None else np.array([unseen]))
     assert kind[0] == 2
     T, w, ra, rb = d["T"], d["w"], d["ra"], d["rb"]
     rows = np.stack([T[:, 0], ra * T[:, 0], rb * T[:, 0], T[:, 1], ra * ra * T[:, 0],
@@ -1508,4 +1594,108 @@ def test_conic_fold_that_fits_every_ray_is_still_uncertain():
     own = base[:9].sum(axis=0) + co[0]
     kids = base[9:].sum(axis=0) + ck[0]
     est = tolerances.MASSPROPS_CHILD_ERROR_FACTOR * np.abs(own - kids) + unc[0]
-    assert np.all(np.abs(kids - d["ref"]) <= est)
+    assert np.all(np.abs(kids - d["ref"]) <= est) == (unseen is not False)
+
+
+def test_footprints_find_the_face_a_fold_cell_misses():
+    """The reviewer's fold cell (tests/data/fold_cell_half_ellipsoid.npz): its rays cross
+    only the curved face 0, and the cut's footprint (face 1) reaches it, so
+    :func:`_unseen_faces` flags it; with face 1 counted as crossed, or its footprint
+    moved off the cell, it does not."""
+    from solidray.massprops import _footprint_index, _unseen_faces
+    d = np.load(Path(__file__).parent / "data" / "fold_cell_half_ellipsoid.npz")
+    fr, box, face = _reviewer_half_ellipsoid()
+    rect = d["rect"][None].astype(float)
+    faces = d["faces"][None].astype(np.int64)
+    assert set(faces[faces >= 0].tolist()) == {0}
+    a0, a1, b0, b1 = rect[0]
+    # both footprints meet the cell (the cut's reaches 0.584 of the cell's 0.578..0.612)
+    assert np.all(box[:, [0, 2]] < [a1, b1]) and np.all(box[:, [1, 3]] > [a0, b0])
+    assert _unseen_faces(rect, faces, *_footprint_index(box, face, fr))[0]
+    crossed = faces.copy()
+    crossed[0, 0, 1] = 1
+    assert not _unseen_faces(rect, crossed, *_footprint_index(box, face, fr))[0]
+    off = box.copy()
+    off[1, :2] = [a1 + 1e-3, a1 + 2e-3]
+    assert not _unseen_faces(rect, faces, *_footprint_index(off, face, fr))[0]
+
+
+def test_unseen_faces_against_brute_force():
+    """:func:`_unseen_faces` with its bins against a direct loop over every footprint,
+    on random cells, faces and boxes (boxes reaching past the plane and tiny ones)."""
+    from solidray.massprops import _footprint_index, _unseen_faces
+    rng = np.random.default_rng(7)
+    fr = ray_frame(rng.uniform(-1.0, 1.0, (5, 4, 4, 3)), DIRECTION)
+    lo, hi = fr.lo, fr.hi
+    nbox, ncell = 300, 500
+    c = rng.uniform(lo - 0.1, hi + 0.1, (nbox, 2))
+    half = (hi - lo) * 10.0 ** rng.uniform(-4.0, -0.5, (nbox, 2))
+    box = np.column_stack([c[:, 0] - half[:, 0], c[:, 0] + half[:, 0],
+                           c[:, 1] - half[:, 1], c[:, 1] + half[:, 1]])
+    face = rng.integers(0, 12, nbox)
+    cc = rng.uniform(lo, hi, (ncell, 2))
+    ch = (hi - lo) * 10.0 ** rng.uniform(-3.0, -1.0, (ncell, 2))
+    rect = np.column_stack([cc[:, 0] - ch[:, 0], cc[:, 0] + ch[:, 0],
+                            cc[:, 1] - ch[:, 1], cc[:, 1] + ch[:, 1]])
+    # each cell's rays cross a few of the 12 faces (a -1 ends a ray's list)
+    own = np.argsort(rng.uniform(size=(ncell, 12)), axis=1)[:, :3]
+    faces = np.take_along_axis(own, rng.integers(0, 3, (ncell, 45 * 4)), axis=1)
+    faces = faces.reshape(ncell, 45, 4)
+    faces[rng.uniform(size=faces.shape[:2]) < 0.5, 1:] = -1
+    got = _unseen_faces(rect, faces, *_footprint_index(box, face, fr))
+    want = np.zeros(ncell, bool)
+    for k in range(ncell):
+        seen = set()
+        for row in faces[k]:
+            for f in row:
+                if f < 0:
+                    break
+                seen.add(int(f))
+        meets = ((box[:, 0] <= rect[k, 1]) & (box[:, 1] >= rect[k, 0])
+                 & (box[:, 2] <= rect[k, 3]) & (box[:, 3] >= rect[k, 2]))
+        want[k] = any(int(f) not in seen for f in face[meets])
+    assert want.any() and not want.all()
+    assert np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("name", ["torus", "box_with_holes"])
+def test_footprints_hold_their_faces(name):
+    """:func:`footprints` hold the projection of every point of each face that lies on
+    the face (Bernstein evaluation written here, 13 x 13 points per patch, kept where the
+    model's trim says so), in a box of that face; on the plate with holes, the trimmed
+    faces' sub-patches that hold none of the face are left out."""
+    from solidray.massprops import footprints
+    model = load_step(MODELS / f"{name}.step")
+    ps = model.patches
+    fr = ray_frame(ps.control_points, DIRECTION)
+    box, face = footprints(model, ps, fr)
+    n_all = len(box)
+    if name == "torus":     # one face of 6144 patches: a sample of them
+        ps = ps.subset(np.arange(0, len(ps), 41))
+        box, face = footprints(model, ps, fr)
+    s = np.linspace(0.0, 1.0, 13)
+    B = np.stack([(1 - s) ** 3, 3 * s * (1 - s) ** 2, 3 * s * s * (1 - s), s ** 3], axis=1)
+    pts = np.einsum("ui,vj,pijc->puvc", B, B, ps.control_points).reshape(len(ps), -1, 3)
+    pm = ps.param_map
+    S, T = np.meshgrid(s, s, indexing="ij")
+    u = pm[:, 0:1] + S.ravel()[None] * (pm[:, 1:2] - pm[:, 0:1])
+    v = pm[:, 2:3] + T.ravel()[None] * (pm[:, 3:4] - pm[:, 2:3])
+    pf = np.broadcast_to(ps.face[:, None], u.shape)
+    on = model.face_contains(pf.ravel(), u.ravel(), v.ravel()).reshape(u.shape)
+    loc = (pts - fr.center) @ fr.axes[:2].T
+
+    def held(f, q):
+        bx = box[face == f]
+        return ((q[:, None, 0] >= bx[None, :, 0]) & (q[:, None, 0] <= bx[None, :, 1])
+                & (q[:, None, 1] >= bx[None, :, 2])
+                & (q[:, None, 1] <= bx[None, :, 3])).any(axis=1)
+
+    missed = 0
+    for f in np.unique(pf):
+        assert held(f, loc[on & (pf == f)]).all(), f"face {f}"
+        missed += int((~held(f, loc[~on & (pf == f)])).sum())
+    if name == "box_with_holes":     # the plates' squares lose their holes' sub-patches
+        assert missed > 0
+    else:
+        assert n_all == len(model.patches) * 16 and not (~on).any()
+
