@@ -777,41 +777,47 @@ def _planar_side(faces, nc, k, i, face_planar):
 
 @njit(cache=True, nogil=True)
 def _across_pinned(x, y, sel, g1, g2, pivot_min):
-    """Whether the rows where ``sel`` is true pin down ``v ~ c0 + c1 x + c2 y + c3 s^2``,
-    ``s`` the coordinate along ``(g1, g2)`` (a line's normal): at least 8 rows and every
-    Cholesky pivot of the normal matrix, scaled to a unit diagonal, at least
-    ``pivot_min`` (as :func:`_fit_poly`).  False for a strip of rays fewer than three
-    rows wide across the line."""
+    """Whether the rows where ``sel`` is true pin down
+    ``v ~ c0 + c1 x + c2 y + c3 s^2 + c4 t^2``, ``s`` the coordinate along ``(g1, g2)`` (a
+    line's normal) and ``t`` along the line: at least 10 rows and every Cholesky pivot of
+    the normal matrix, scaled to a unit diagonal, at least ``pivot_min`` (as
+    :func:`_fit_poly`).  False for a strip of rays in two straight rows, whatever its
+    slant to the line (on two parallel lines some ``s^2 - k t^2`` is linear): a slanted
+    strip's spread in ``s`` comes from running along the line, where curvature along it
+    would pass for curvature across it."""
     gn = math.sqrt(g1 * g1 + g2 * g2)
     if not gn > 0.0:
         return False
     u1, u2 = g1 / gn, g2 / gn
-    m = np.zeros((4, 4))
-    ph = np.zeros(4)
+    nb = 5
+    m = np.zeros((nb, nb))
+    ph = np.zeros(nb)
     n = 0
     for i in range(x.shape[0]):
         if not sel[i]:
             continue
         n += 1
         sv = u1 * x[i] + u2 * y[i]
+        tv = u1 * y[i] - u2 * x[i]
         ph[0] = 1.0
         ph[1] = x[i]
         ph[2] = y[i]
         ph[3] = sv * sv
-        for a in range(4):
-            for b in range(a, 4):
+        ph[4] = tv * tv
+        for a in range(nb):
+            for b in range(a, nb):
                 m[a, b] += ph[a] * ph[b]
-    if n < 8:
+    if n < 2 * nb:
         return False
-    sc = np.zeros(4)
-    for a in range(4):
+    sc = np.zeros(nb)
+    for a in range(nb):
         if m[a, a] <= 0.0:
             return False
         sc[a] = 1.0 / math.sqrt(m[a, a])
-    for a in range(4):
-        for b in range(a, 4):
+    for a in range(nb):
+        for b in range(a, nb):
             m[a, b] *= sc[a] * sc[b]
-    for a in range(4):
+    for a in range(nb):
         d = m[a, a]
         for k in range(a):
             d -= m[k, a] * m[k, a]
@@ -819,7 +825,7 @@ def _across_pinned(x, y, sel, g1, g2, pivot_min):
             return False
         d = math.sqrt(d)
         m[a, a] = d
-        for b in range(a + 1, 4):
+        for b in range(a + 1, nb):
             e = m[a, b]
             for k in range(a):
                 e -= m[k, a] * m[k, b]
@@ -1397,8 +1403,9 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 # to the line unchecked (the flat half ellipsoid's rim, its base grazed:
                 # the entered side two rows of rays wide, T0 curved 300/unit across a
                 # cell, a row of kink cells each 4e-9 of the volume off on estimates of
-                # 1e-11).  Kept only where its rays span the line's normal thrice over
-                # (the curvature across the line pinned), so that the rules see it
+                # 1e-11).  Kept only where its rays stand in three rows or more (its
+                # curvature across the line pinned, _across_pinned), so that the rules
+                # see it
                 # (or where every face its rays cross is a plane: T0 is then linear)
                 g1, g2 = cB[0, 1] - cA[0, 1], cB[0, 2] - cA[0, 2]
                 if not ((okA or _planar_side(faces, nc, k, ia if sa == s0 else ib,
@@ -2208,12 +2215,13 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         nb = np.flatnonzero(bare)
         if nb.size:
             fc, kc = frontier[nb], kids[nb]
-            # A second, independent difference: the cell's corners and centre as a
-            # degree-3 rule against the same children's sum.  Over structure the 3 x 3
-            # rule can agree with the children by accident, and the greedy refinement
-            # keeps exactly such leaves (hemisphere grazed along its base: a leaf holding
-            # the rim's sliver, 2.4e-7 of the volume off on an estimate of 3.3e-10);
-            # two rules on different points rarely both do
+            # A second, independent difference: in each child that sees more than one
+            # structure, its corners and centre as a degree-3 rule against its own 3 x 3
+            # rule, summed over those children.  Over structure the cell's 3 x 3 rule can
+            # agree with the children's sum by accident, and the greedy refinement keeps
+            # exactly such leaves (hemisphere grazed along its base: a leaf holding the
+            # rim's sliver, 2.4e-7 of the volume off on an estimate of 3.3e-10); two
+            # comparisons on different points rarely both do
             if mid >= 0:
                 kf = kc.ravel()
                 mixed = ~(np.all(sigf_l.rows[kf] == sigf_l.rows[kf][:, :1], axis=1)

@@ -384,6 +384,9 @@ MASSPROPS_STRUCTURE_LEVELS = 6
 #: and the total 4.8e-8.  Leaves charged for hidden structure are split down to the same
 #: level (session 15: a rotated box's corner, seen only at its tip by a boundary ray, left
 #: two leaves at 2^-5 of the plane holding 2.2e-7 of the volume each on charges of 2.5e-9).
+#: At every level such a cell's estimate is also at least MASSPROPS_CHILD_ERROR_FACTOR x
+#: the differences between each structured child's 3 x 3 rule and its corners-and-centre
+#: rule (session 17: a grazed hemisphere's leaf 2.4e-7 of the volume off on 3.3e-10).
 MASSPROPS_UNMODELLED_LEVELS = 8
 
 #: Edge probes (massprops.edge_probes): plane points this fraction of the diagonal beside

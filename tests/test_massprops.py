@@ -298,26 +298,32 @@ def _cell_nodes():
     return x, y
 
 
-@pytest.mark.parametrize("normal", [(0.0, 1.0), (0.3, 1.0), (1.0, -0.2)])
+@pytest.mark.parametrize("normal", [(0.0, 1.0), (0.05, 1.0), (0.2, 1.0), (0.3, 1.0),
+                                    (1.0, -0.2)])
 def test_across_pinned_needs_three_rows_across_the_line(normal):
     """A kink side is checked for curvature across its line only where its rays stand in
-    three rows or more across it: the strip beyond a line near the cell's edge, two rows
-    of the children's Gauss points wide (the flat half ellipsoid's grazed rim), is
-    refused; the same strip widened to three rows, and the cell's other side, pass."""
+    three rows or more: the strip of the two top rows of the cell's value rays (the flat
+    half ellipsoid's grazed rim: the entered side two rows wide) is refused, whether the
+    line runs along the rows or slants across them (a slanted strip spreads across the
+    line only by running along it: a reviewer's catch, the first version took a strip
+    slanted by 11 degrees); three rows, and the cell's other side, pass."""
     from solidray.massprops import _across_pinned
     x, y = _cell_nodes()
     g1, g2 = normal
-    s = (g1 * x + g2 * y) / math.hypot(g1, g2)
     pivot = tolerances.MASSPROPS_MODEL_PIVOT_MIN
-    rows = np.unique(np.round(s, 12))[::-1]          # distinct positions across the line
-    two = s >= rows[1] - 1e-12
-    three = s >= rows[2] - 1e-12
-    if g1 == 0.0:                                    # rows along the grid: exactly 2 and 3
-        assert np.unique(np.round(s[two], 12)).size == 2
-        assert not _across_pinned(x, y, two, g1, g2, pivot)
-        assert _across_pinned(x, y, three | (s > 0.3), g1, g2, pivot)
-    assert _across_pinned(x, y, s < 0.2, g1, g2, pivot)
-    assert not _across_pinned(x, y, s > 10.0, g1, g2, pivot)       # no rays at all
+    if abs(g1) < abs(g2):                     # rows of the grid: y = const
+        rows = np.unique(y)[::-1]
+        two, three = y >= rows[1], y >= rows[2]
+        side = y < rows[2]
+    else:                                     # columns: x = const
+        rows = np.unique(x)[::-1]
+        two, three = x >= rows[1], x >= rows[2]
+        side = x < rows[2]
+    assert np.unique(y[two] if abs(g1) < abs(g2) else x[two]).size == 2
+    assert not _across_pinned(x, y, two, g1, g2, pivot)
+    assert _across_pinned(x, y, three, g1, g2, pivot)
+    assert _across_pinned(x, y, side, g1, g2, pivot)
+    assert not _across_pinned(x, y, x > 10.0, g1, g2, pivot)       # no rays at all
     assert not _across_pinned(x, y, np.ones(45, bool), 0.0, 0.0, pivot)   # no line
 
 
