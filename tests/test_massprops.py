@@ -404,15 +404,16 @@ def _kink_cell(exit1, exit2, cell=(0.1, 0.5, 0.2, 0.6)):
         w[:, None] * rows(ra, rb, T))
 
 
-def _kink_errors(data, pivot_min, kink_conic=True, moments=slice(None)):
+def _kink_errors(data, pivot_min, kink_conic=True, moments=slice(None), face_planar=None):
     """(kind, own rule's error, children's error) of :func:`_singular_corrections` on
-    :func:`_kink_cell`'s data, relative per moment, the largest over ``moments``."""
+    :func:`_kink_cell`'s data, relative per moment, the largest over ``moments``
+    (``face_planar``: which of its faces 0, 1, 2 are planes, None for unknown)."""
     from solidray.massprops import _gauss, _singular_corrections
     ra, rb, w, T, sig, faces, rect, exact, base = data
     co, ck, unc, kind = _singular_corrections(
         ra[None], rb[None], T[None], sig[None].astype(np.int64), np.full((1, 45), 2, np.int64),
         faces[None].astype(np.int64), w[None], rect, 9, *_gauss(8),
-        tolerances.MASSPROPS_MODEL_DET_MIN, pivot_min, kink_conic)
+        tolerances.MASSPROPS_MODEL_DET_MIN, pivot_min, kink_conic, face_planar=face_planar)
     own = base[:9].sum(axis=0) + co[0]
     kid = base[9:].sum(axis=0) + ck[0]
     rel = lambda v: (np.abs(v - exact) / np.abs(exact))[moments].max()
@@ -425,13 +426,18 @@ def test_kink_model_of_plane_faces_is_exact_for_every_moment():
     the cell's own rule and its children's agree with the exact moments for all ten to
     rounding (2e-15 here; each side holds about half of the 45 rays); with plane fits (what
     the model had before session 15) the second moments' remainder kink stays: 6e-4 and
-    4e-5 of them for the cell's own rule and its children's."""
+    4e-5 of them for the cell's own rule and its children's.  Plane fits whose sides'
+    curvature nothing pins down are taken only where every face is known to be a plane
+    (session 17): without that knowledge the cell is not modelled."""
     data = _kink_cell(lambda a, b: 1.0 + 0.3 * a + 0.2 * b,
                       lambda a, b: 1.26 - 0.4 * a + 0.1 * b)   # edge a = (0.26 - 0.1 b) / 0.7
     kind, own, kid = _kink_errors(data, tolerances.MASSPROPS_MODEL_PIVOT_MIN)
     assert kind == 1 and own < 1e-12 and kid < 1e-12
-    kind, own, kid = _kink_errors(data, np.inf)      # plane fits only
+    planes = np.ones(3, bool)
+    kind, own, kid = _kink_errors(data, np.inf, face_planar=planes)     # plane fits only
     assert kind == 1 and own > 1e-4 and kid > 1e-5
+    assert _kink_errors(data, np.inf)[0] == 0             # ... on faces not known planar
+    assert _kink_errors(data, np.inf, face_planar=np.array([True, True, False]))[0] == 0
 
 
 def test_kink_model_on_a_curved_edge():
