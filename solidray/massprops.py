@@ -683,6 +683,35 @@ def _fit_linear(x, y, v, sel, det_min):
 
 
 @njit(cache=True, nogil=True)
+def _pinned_cholesky(m, nco, pivot_min, sc):
+    """Scale the upper triangle of a normal matrix ``m`` (its first ``nco`` rows and
+    columns) to a unit diagonal, the factors into ``sc``, and factor it in place (upper
+    Cholesky).  False where a diagonal entry is not positive or a pivot (squared) is below
+    ``pivot_min``: the rows do not pin some direction of the fit down."""
+    for a in range(nco):
+        if m[a, a] <= 0.0:
+            return False
+        sc[a] = 1.0 / math.sqrt(m[a, a])
+    for a in range(nco):
+        for b in range(a, nco):
+            m[a, b] *= sc[a] * sc[b]
+    for a in range(nco):
+        d = m[a, a]
+        for k in range(a):
+            d -= m[k, a] * m[k, a]
+        if d < pivot_min:
+            return False
+        d = math.sqrt(d)
+        m[a, a] = d
+        for b in range(a + 1, nco):
+            e = m[a, b]
+            for k in range(a):
+                e -= m[k, a] * m[k, b]
+            m[a, b] = e / d
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _fit_poly(x, y, v, sel, degree, pivot_min):
     """Least-squares polynomial of total degree 2 or 3 (:func:`_poly`'s monomials)
     ``v ~ p(x, y)`` over the rows where ``sel`` is true, in cell coordinates [-1, 1].
@@ -721,27 +750,10 @@ def _fit_poly(x, y, v, sel, degree, pivot_min):
         return c, False
     # Scale to a unit diagonal, then Cholesky (upper, in place)
     sc = np.zeros(10)
-    for a in range(nco):
-        if m[a, a] <= 0.0:
-            return c, False
-        sc[a] = 1.0 / math.sqrt(m[a, a])
+    if not _pinned_cholesky(m, nco, pivot_min, sc):
+        return c, False
     for a in range(nco):
         r[a] *= sc[a]
-        for b in range(a, nco):
-            m[a, b] *= sc[a] * sc[b]
-    for a in range(nco):
-        d = m[a, a]
-        for k in range(a):
-            d -= m[k, a] * m[k, a]
-        if d < pivot_min:
-            return c, False
-        d = math.sqrt(d)
-        m[a, a] = d
-        for b in range(a + 1, nco):
-            e = m[a, b]
-            for k in range(a):
-                e -= m[k, a] * m[k, b]
-            m[a, b] = e / d
     # Solve R^T z = r, then R c = z
     z = np.zeros(10)
     for a in range(nco):
@@ -809,28 +821,7 @@ def _across_pinned(x, y, sel, g1, g2, pivot_min):
                 m[a, b] += ph[a] * ph[b]
     if n < 2 * nb:
         return False
-    sc = np.zeros(nb)
-    for a in range(nb):
-        if m[a, a] <= 0.0:
-            return False
-        sc[a] = 1.0 / math.sqrt(m[a, a])
-    for a in range(nb):
-        for b in range(a, nb):
-            m[a, b] *= sc[a] * sc[b]
-    for a in range(nb):
-        d = m[a, a]
-        for k in range(a):
-            d -= m[k, a] * m[k, a]
-        if d < pivot_min:
-            return False
-        d = math.sqrt(d)
-        m[a, a] = d
-        for b in range(a + 1, nb):
-            e = m[a, b]
-            for k in range(a):
-                e -= m[k, a] * m[k, b]
-            m[a, b] = e / d
-    return True
+    return _pinned_cholesky(m, nb, pivot_min, np.zeros(nb))
 
 
 @njit(cache=True, nogil=True)
