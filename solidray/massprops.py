@@ -1923,7 +1923,7 @@ class _Corners:
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True, probes=None,
-                   footprints=None, face_planar=None) -> QuadratureResult:
+                   footprints=None, face_planar=None, threads=None) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -1959,6 +1959,13 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         surface, each with the face it belongs to (:func:`footprints`).  Without them
         every fold on a conic is charged its difference from the line model; with them,
         only those whose cell a face none of its rays crosses may reach.
+    face_planar : (F,) bool, optional
+        Which faces (the caster's face indices) are planes (:func:`_planar_faces`): a
+        kink side that crosses planes only is modelled even where its rays cannot pin its
+        curvature (T0 is linear there).
+    threads : int, optional
+        Threads for the cells' kink and fold corrections (None: one); the result does
+        not depend on it.
 
     Returns
     -------
@@ -2187,7 +2194,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             if sel.size:
                 co, ck, un, model_kind[sel] = _correct(ray_l, sigf_l.rows, Tf_l.rows,
                                                        frontier[sel], kids[sel], gq, gqw,
-                                                       foot, face_planar=face_planar)
+                                                       foot, face_planar=face_planar,
+                                                       threads=threads)
                 counts["singular"] += sel.size
                 counts["kink"] += int((model_kind == 1).sum())
                 counts["fold"] += int((model_kind == 2).sum())
@@ -2987,12 +2995,19 @@ def _unseen_faces(rect, faces, box, box_face, start, items, lo, size, nbx, nby):
     return out
 
 
-def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, face_planar=None):
+#: Cells below which :func:`_correct` does not split its work for the threads (a work
+#: setting: the corrections are per cell, so no split changes a bit).
+_CORRECT_BLOCK_MIN = 256
+
+
+def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, face_planar=None,
+             threads=None):
     """Singular corrections (own rule, children's rules) of ``cells`` (m,) with their
     children ``kids`` (m, 4), from the per-ray data stored by ``evaluate`` (``ray_l``: per
     evaluation, a tuple of its cells' arrays; ``sigf`` (cells, r), ``Tf`` (cells, r, 3):
     every cell's ray signatures and sums; ``foot``: :func:`_footprint_index` of the
-    solid's patches, or None)."""
+    solid's patches, or None; ``face_planar``: :func:`_planar_faces`; ``threads``: how
+    many to run the cells' corrections on, in blocks, or None for one)."""
     sizes = np.cumsum([0] + [x[0].shape[0] for x in ray_l])
 
     def where(idx):
@@ -3029,11 +3044,25 @@ def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, face_planar=None):
     npar = ray_l[0][0].shape[1]
     fs = fs.astype(np.int64, copy=False)
     unseen = None if foot is None else _unseen_faces(rect, fs, *foot)
-    return _singular_corrections(ra, rb, T, sig.astype(np.int64, copy=False),
-                                 nc.astype(np.int64, copy=False), fs, w, rect, npar, gx, gw,
-                                 tolerances.MASSPROPS_MODEL_DET_MIN,
-                                 tolerances.MASSPROPS_MODEL_PIVOT_MIN, unseen=unseen,
-                                 face_planar=face_planar)
+    sig = sig.astype(np.int64, copy=False)
+    nc = nc.astype(np.int64, copy=False)
+
+    def run(lo, hi):
+        return _singular_corrections(ra[lo:hi], rb[lo:hi], T[lo:hi], sig[lo:hi], nc[lo:hi],
+                                     fs[lo:hi], w[lo:hi], rect[lo:hi], npar, gx, gw,
+                                     tolerances.MASSPROPS_MODEL_DET_MIN,
+                                     tolerances.MASSPROPS_MODEL_PIVOT_MIN,
+                                     unseen=None if unseen is None else unseen[lo:hi],
+                                     face_planar=face_planar)
+
+    # Each cell's correction is its own: blocks of cells on the threads give the same bits
+    nt = 1 if threads is None else int(threads)
+    if nt < 2 or m < 2 * _CORRECT_BLOCK_MIN:
+        return run(0, m)
+    cuts = [m * i // nt for i in range(nt + 1)]
+    with ThreadPoolExecutor(nt) as pool:
+        parts = list(pool.map(run, cuts[:-1], cuts[1:]))
+    return tuple(np.concatenate([part[j] for part in parts]) for j in range(4))
 
 
 def _budget_ratio(Q, dm, frame: RayFrame, scale, tolerance, volume_only) -> float:
@@ -3669,7 +3698,8 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
                        probes=edge_probes(src, ps, frame, tolerance),
-                       footprints=footprints(src, ps, frame), face_planar=_planar_faces(src))
+                       footprints=footprints(src, ps, frame), face_planar=_planar_faces(src),
+                       threads=_n_threads(threads))
     return frame, cast, fixed, q
 
 

@@ -669,6 +669,21 @@ def test_deterministic_across_threads(cube_run):
     assert a.total.rays == b.total.rays
 
 
+def test_kink_and_fold_corrections_split_over_threads_keep_the_bits(monkeypatch):
+    """The cells' kink and fold corrections run in blocks on the threads: with every
+    block a few cells (the split forced), 1, 2 and 3 threads give the same bits."""
+    import solidray.massprops as mpm
+    model = load_step(MODELS / "cylinder.step")
+    ref = mass_properties(model, 1e-3, threads=1).total
+    monkeypatch.setattr(mpm, "_CORRECT_BLOCK_MIN", 1)
+    for t in (2, 3):
+        r = mass_properties(model, 1e-3, threads=t).total
+        assert r.rays == ref.rays
+        assert r.volume == ref.volume
+        assert np.array_equal(r.inertia, ref.inertia)
+        assert np.array_equal(r.error_estimate["inertia"], ref.error_estimate["inertia"])
+
+
 def test_deterministic_across_threads_on_a_step_part():
     """Rounds cut into one block per thread and rounds cut into fixed blocks give the same
     bits on 1, 2 and 3 threads (casts too small to cut: the cube test above)."""
