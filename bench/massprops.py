@@ -7,6 +7,7 @@
     python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL ...]
     python bench/massprops.py --leaf-errors FINE [--tolerance 1e-6] [MODEL ...]
     python bench/massprops.py --unmodelled-groups [--tolerance 1e-6] [MODEL or FILE.step ...]
+    python bench/massprops.py --leaf-reference KIND [--sample 20] [MODEL or FILE.step ...]
 
 Per model (after import): seconds, rays, quadtree cells and depth, inconsistent/repaired
 rays, and the relative errors against OCCT's BRepGProp (reference.json) next to solidray's
@@ -36,6 +37,16 @@ the FINE run's leaves inside each leaf of the first as that leaf's reference val
 leaf kind (as ``--estimate-parts``) the leaves' volume errors, summed signed and absolute,
 against their estimates, and the leaves of largest error.  It is the measurement behind
 ``tolerances.MASSPROPS_UNMODELLED_LEVELS`` (``--leaf-errors 1e-7 bspline_block``).
+
+``--leaf-reference KIND`` (KIND one of "no model", "kink", "fold", "uniform", "hidden
+structure") draws ``--sample`` leaves of that kind at random from each model's run and
+integrates each again independently of the quadrature (Gauss across it; along each line
+its signature changes found by bisection, each piece integrated with a rule graded
+towards both ends): the sum of their estimates over the sum of their actual volume
+errors, and how many fall below their error.  Unlike ``--leaf-errors`` it needs no finer
+run, whose fold leaves are not exact enough to judge a coarse run's (session 17: a fold
+leaf within 2e-12 of this reference, 2.7e-9 off a 1e-8 run's leaves).  About 350 rays per
+line, about 17k per leaf: 2-3 s each.
 
 ``--unmodelled-groups`` counts, over the cells a run tests that hold rays of several
 structures and that no kink or fold model fits, how many structure groups (signatures)
@@ -303,6 +314,78 @@ def unmodelled_groups(names, tol, max_rays, threads):
               + ", ".join(f"{g}: {c}" for g, c in sorted(smallest.items())[:6]), flush=True)
 
 
+REFERENCE_KINDS = ("no model", "kink", "fold", "uniform", "hidden structure")
+
+
+def _cell_reference(cast, a0, ha, b0, hb, na=48, nb=257, ng=24, bisect=48):
+    """The volume moment of one cell from its caster, independently of the quadrature: Gauss
+    in a (``na`` nodes); along each line every signature change (on ``nb`` samples, then
+    ``bisect`` bisections) cuts [b0, b0 + hb], and each piece is integrated with an
+    ``ng``-point rule graded towards both ends (b = e0 + (e1 - e0)(3u^2 - 2u^3): a square
+    root's or a kink's end is then smooth in u)."""
+    ga, gwa = np.polynomial.legendre.leggauss(na)
+    gs, gws = np.polynomial.legendre.leggauss(ng)
+    u, wu = (gs + 1) / 2, gws / 2
+    tot = 0.0
+    for xa, wa in zip(ga, gwa):
+        a = a0 + (xa + 1) / 2 * ha
+        bb = np.linspace(b0, b0 + hb, nb)
+        sg = cast(np.full(nb, a), bb).sig
+        edges = [b0]
+        for t in np.flatnonzero(np.diff(sg) != 0):
+            lo, hi = bb[t], bb[t + 1]
+            for _ in range(bisect):
+                m = 0.5 * (lo + hi)
+                if cast(np.array([a]), np.array([m])).sig[0] == sg[t]:
+                    lo = m
+                else:
+                    hi = m
+            edges.append(0.5 * (lo + hi))
+        edges.append(b0 + hb)
+        s = 0.0
+        for e0, e1 in zip(edges[:-1], edges[1:]):
+            if e1 <= e0:
+                continue
+            bq = e0 + (e1 - e0) * (3 * u ** 2 - 2 * u ** 3)
+            jac = (e1 - e0) * (6 * u - 6 * u ** 2)
+            s += np.sum(cast(np.full(bq.size, a), bq).T[:, 0] * jac * wu)
+        tot += s * wa * ha / 2
+    return tot
+
+
+def leaf_reference(names, tol, kind, sample, max_rays, threads, seed=1):
+    """The ``--leaf-reference KIND`` table (see the module's docstring)."""
+    print(f"tolerance {tol:g}; {sample} leaves of kind '{kind}' drawn at random (seed {seed}), "
+          f"each against an independent reference of its volume moment")
+    rng = np.random.default_rng(seed)
+    for name in names:
+        path = Path(name) if name.endswith((".step", ".stp")) else (
+            ROOT / "models" / REF["models"][name]["file"])
+        frame, cast, q = _mp._quadrature(path, tol, max_rays=max_rays, threads=threads)
+        lv, ci, cj, nx, ny = q.leaves
+        kinds = np.where(q.leaf_hidden, "hidden structure", np.where(
+            q.leaf_uniform, "uniform", np.where(q.leaf_model == 1, "kink", np.where(
+                q.leaf_model == 2, "fold", "no model"))))
+        idx = np.flatnonzero(kinds == kind)
+        pick = rng.choice(idx, min(sample, idx.size), replace=False) if idx.size else idx
+        span = frame.hi - frame.lo
+        err, est = [], []
+        for k in pick:
+            ha, hb = span[0] / (nx * 2.0 ** lv[k]), span[1] / (ny * 2.0 ** lv[k])
+            ref = _cell_reference(cast, frame.lo[0] + ci[k] * ha, ha,
+                                  frame.lo[1] + cj[k] * hb, hb)
+            err.append(abs(q.leaf_values[k, 0] - ref))
+            est.append(q.leaf_errors[k, 0])
+        err, est = np.array(err), np.array(est)
+        if not pick.size:
+            print(f"{Path(name).stem:18s} no '{kind}' leaves", flush=True)
+            continue
+        print(f"{Path(name).stem:18s} {pick.size} of {idx.size} leaves: sum est / sum |err| "
+              f"{est.sum() / max(err.sum(), 1e-300):.3g}; leaves under their error "
+              f"{int((err > est).sum())}, the worst by {np.max(err / np.maximum(est, 1e-300)):.3g}x",
+              flush=True)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="*")
@@ -320,6 +403,10 @@ def main(argv=None) -> None:
                     help="split each model's inertia estimate by leaf kind instead")
     ap.add_argument("--leaf-errors", type=float, default=None, metavar="FINE",
                     help="each leaf's actual error against a run at tolerance FINE instead")
+    ap.add_argument("--leaf-reference", default=None, metavar="KIND",
+                    choices=("no model", "kink", "fold", "uniform", "hidden structure"),
+                    help="leaves of this kind against an independent reference instead")
+    ap.add_argument("--sample", type=int, default=20, help="leaves for --leaf-reference")
     ap.add_argument("--unmodelled-groups", action="store_true",
                     help="count the structure groups of cells no model fits instead")
     args = ap.parse_args(argv)
@@ -334,6 +421,10 @@ def main(argv=None) -> None:
         return
     if args.unmodelled_groups:
         unmodelled_groups(names, args.tolerance, args.max_rays, args.threads)
+        return
+    if args.leaf_reference is not None:
+        leaf_reference(names, args.tolerance, args.leaf_reference, args.sample,
+                       args.max_rays, args.threads)
         return
     if args.leaf_errors is not None:
         leaf_errors(names, args.tolerance, args.leaf_errors, args.max_rays, args.threads)

@@ -1284,6 +1284,10 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
         Cells that a face none of their rays crosses may reach (:func:`_unseen_faces`);
         a fold on a conic is charged its difference from the line model only there.
         None: every cell (no footprints known).
+    face_planar : (F,) bool, optional
+        Which faces are planes (by the indices in ``faces``): a kink side whose rays
+        cannot pin T0's curvature is still modelled where every face it crosses is one
+        (:func:`_planar_side`).  None: no face is known to be.
 
     Returns
     -------
@@ -2033,10 +2037,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         hb = span[1] / (ny * 2.0 ** lvl)
         a = (frame.lo[0] + (ci[:, None] + px[None, :]) * ha[:, None]).ravel()
         b = (frame.lo[1] + (cj[:, None] + py[None, :]) * hb[:, None]).ravel()
-        sh = (top - lvl)[:, None]
-        gi = ((ci[:, None] + np.array([0, 1, 0, 1])[None]) << sh)
-        gj = ((cj[:, None] + np.array([0, 0, 1, 1])[None]) << sh)
-        keys = gi * kmul + gj
+        keys = _corner_keys(lvl, ci, cj, top, kmul)
         new = np.unique(keys.ravel())
         new = corners.missing(new)
         ca = frame.lo[0] + (new // kmul) * (span[0] / (nx * 2.0 ** top))
@@ -2130,9 +2131,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         oy = np.array([0.0, 0.0, 1.0, 1.0, 0.5])
         a = (frame.lo[0] + (ci[:, None] + ox[None]) * ha[:, None]).ravel()
         b = (frame.lo[1] + (cj[:, None] + oy[None]) * hb[:, None]).ravel()
-        sh = (top - lv)[:, None]
-        keys = (((ci[:, None] + np.array([0, 1, 0, 1])[None]) << sh) * kmul
-                + ((cj[:, None] + np.array([0, 0, 1, 1])[None]) << sh))
+        keys = _corner_keys(lv, ci, cj, top, kmul)
         T = np.concatenate([corners.T[corners.index(keys)],
                             Tf_l.rows[cells][:, mid][:, None]], axis=1)
         w = (np.outer(ha * hb, cw)).ravel()
@@ -2223,8 +2222,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             # comparisons on different points rarely both do
             if mid >= 0:
                 kf = kc.ravel()
-                mixed = ~(np.all(sigf_l.rows[kf] == sigf_l.rows[kf][:, :1], axis=1)
-                          & np.all(csig_l.rows[kf] == sigf_l.rows[kf][:, :1], axis=1))
+                mixed = ~uni_l.rows[kf]    # its rays or corners see more than one structure
                 d2 = np.abs(corner_rule(kf) - Q_l.rows[kf]) * mixed[:, None]
                 err[nb] = np.maximum(err[nb], child_factor * d2.reshape(nb.size, 4, 10).sum(axis=1))
             sg = np.concatenate([sigf_l.rows[fc], sigf_l.rows[kc].reshape(nb.size, -1)], axis=1)
@@ -2355,6 +2353,15 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                              else np.zeros(order.shape[0], bool)))
 
 
+def _corner_keys(lvl, ci, cj, top, kmul):
+    """(..., 4) int: the keys of the corners (0, 0), (1, 0), (0, 1), (1, 1) of cells
+    ``ci, cj`` at levels ``lvl`` (arrays of one shape) on the finest grid, ``top`` levels
+    down, as :class:`_Corners` stores them."""
+    sh = (top - np.asarray(lvl))[..., None]
+    return (((ci[..., None] + np.array([0, 1, 0, 1])) << sh) * kmul
+            + ((cj[..., None] + np.array([0, 0, 1, 1])) << sh))
+
+
 def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corners, top, kmul):
     """The child-corner part of :func:`_hidden_structure` for leaves with children
     ``kids`` (m, 4) at levels ``lvl`` (m,): which leaves a child's corner ray sees a
@@ -2383,13 +2390,8 @@ def _probe_hidden(kids, lvl, ci, cj, sigf, csig, Tf, corners, top, kmul):
         if hid.any():
             ii = np.flatnonzero(hid)
             # the children's corner keys, as evaluate made them
-            L = lvl[sl][ii] + 1
-            sh = (top - L)[:, None, None]
-            kci = ci[kk[ii]][:, :, None]
-            kcj = cj[kk[ii]][:, :, None]
-            gi = (kci + np.array([0, 1, 0, 1])[None, None]) << sh
-            gj = (kcj + np.array([0, 0, 1, 1])[None, None]) << sh
-            keys = (gi * kmul + gj).reshape(ii.size, -1)
+            L = np.broadcast_to((lvl[sl][ii] + 1)[:, None], (ii.size, 4))
+            keys = _corner_keys(L, ci[kk[ii]], cj[kk[ii]], top, kmul).reshape(ii.size, -1)
             pT = corners.T[corners.index(keys.ravel())].reshape(ii.size, -1, 3)
             dT[st + ii] = _probe_differences(pT, np.ascontiguousarray(vT[ii]), seen[ii])
             hidden[st + ii] = True
