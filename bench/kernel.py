@@ -642,7 +642,7 @@ def main(argv=None):
           f"{ratio(t, 1, 0):.2f}, parallel {ratio(t, 3, 2):.2f}. The machine is shared with "
           f"other jobs, which caps the 2-thread figure.  'parallel': every ray along the "
           f"patch's normal at its centre (the mass-properties case: each patch is prescaled "
-          f"once per call, kernel/_lanes._setup).")
+          f"once per call, kernel/_lanes._setup_pairs).")
 
     # 4. profile ------------------------------------------------------------------------
     print("\n## Profile: the pieces of one subdivision, in isolation (L=24 datapath)\n")

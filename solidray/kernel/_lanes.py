@@ -42,75 +42,84 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
 
 
 @njit(**CALL)
-def _setup(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, depth_pad, max_depth,
-           widen, q, p, m, o, d, inv, om, root, frame, pf, x, lp, lane, shared, pair_slot, c_q,
-           c_m, c_f, c_s):
-    """Prescale pair x into ``lane`` (as :func:`_chip.intersect_pair` and the start of
-    ``search``).
+def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, accuracy,
+                 depth_pad, max_depth, widen, shared, pair_slot, hit, plp, pq, pf, q, p, m, o,
+                 d, inv, om, root, frame, c_m, c_f, c_s):
+    """Prescale every pair, as :func:`_chip.intersect_pair` and the start of ``search``,
+    before the lanes start.
 
-    Fills ``q (3, 4, 4)``, the lane's test parameters in ``lp`` (origin moved to the entry
-    point, 1/direction, padding, accuracy, the padded root box) and the pair's row
-    ``pf[x]`` (see the column constants); returns whether the ray meets the root box.
-    ``m, o, d, inv, om`` (3,) and ``root`` (2, 3) are scratch.  Whole arrays and indices, no
-    views: in this loop a view's reference counting costs more than the arithmetic.
+    Per pair x: ``hit[x]`` whether its ray meets the root box; then its lane's test
+    parameters in ``plp[x]`` (the rows of ``lp``: origin moved to the entry point,
+    1/direction, padding, accuracy, the padded root box, the leaf flag), its control
+    points in row ``pair_slot[x]`` of ``pq`` (as ``qv``'s column) and the results' row
+    ``pf[x]`` (see the column constants).  ``q, p, m, o, d, inv, om, root, frame`` are
+    scratch.
 
     With ``shared`` (every ray has the same direction, bit for bit) a patch's prescale
     (:func:`_chip.patch_in_chip`, which depends on the patch and the direction only) is
-    computed once and kept in the pair's slot ``pair_slot[x]`` (one per patch) of ``c_q``
-    (S, 3, 4, 4), ``c_m`` (S, 3), ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew; unit
-    0 while the slot is empty): the same bits as computing it for every pair.
+    computed once, at its slot ``pair_slot[x]`` (one per patch) of ``pq``, ``c_m`` (S, 3),
+    ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew; unit 0 while the slot is empty):
+    the same bits as computing it for every pair.  Otherwise ``pair_slot[x]`` is x.
+
+    The set-up runs here, all pairs in one loop, and a lane only copies a pair's: numba
+    passes an array to a compiled call as its fields, and a call of thirty arrays costs
+    200-270 ns more than one of one (numba 0.68.1, ``bench/call_cost.py``).  Setting up each
+    pair from the lanes' loop through two such calls made a pair at D = 1 cost 440-520 ns,
+    now 260-300 ns (mass-properties rays of plate_many_holes).
     """
-    if shared:
-        s = pair_slot[x]
-        if c_s[s, 0] == 0.0:
+    for x in range(pair_patch.shape[0]):
+        k = pair_patch[x]
+        r = pair_ray[x]
+        sl = pair_slot[x]
+        if shared and c_s[sl, 0] != 0.0:
+            for c in range(3):
+                m[c] = c_m[sl, c]
+                for i in range(4):
+                    for j in range(4):
+                        q[c, i, j] = pq[sl, 16 * c + 4 * i + j]
+                for b in range(3):
+                    frame[c, b] = c_f[sl, c, b]
+            unit = c_s[sl, 0]
+            far = c_s[sl, 1]
+            skew = c_s[sl, 2]
+        else:
             unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p,
                                             m, frame)
             for c in range(3):
-                c_m[s, c] = m[c]
                 for i in range(4):
                     for j in range(4):
-                        c_q[s, c, i, j] = q[c, i, j]
-                for b in range(3):
-                    c_f[s, c, b] = frame[c, b]
-            c_s[s, 0] = unit
-            c_s[s, 1] = far
-            c_s[s, 2] = skew
-        else:
-            for c in range(3):
-                m[c] = c_m[s, c]
-                for i in range(4):
-                    for j in range(4):
-                        q[c, i, j] = c_q[s, c, i, j]
-                for b in range(3):
-                    frame[c, b] = c_f[s, c, b]
-            unit = c_s[s, 0]
-            far = c_s[s, 1]
-            skew = c_s[s, 2]
-    else:
-        unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p, m,
-                                        frame)
-    pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, accuracy, m, unit, far,
-                                skew, frame, o, d)
-    inverse_direction(d, inv)
-    # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
-    t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root, om)
-    if t_in > t_out:
-        return False
-    for c in range(3):
-        lp[LP_OM + c, lane] = om[c]
-        lp[LP_INV + c, lane] = inv[c]
-        lp[LP_BOX + c, lane] = root[0, c]
-        lp[LP_BOX + 3 + c, lane] = root[1, c]
-    lp[LP_PADLO, lane] = pre + move_pad
-    lp[LP_PADHI, lane] = (pre + move_pad) + depth_pad[1]
-    lp[LP_ACC, lane] = acc_grid
-    lp[LP_LEAF, lane] = 1.0 if max_depth <= 1 else 0.0
-    pf[x, _UNIT] = unit
-    pf[x, _TENTRY] = t_in
-    for a in range(3):
-        for b in range(3):
-            pf[x, _FRAME + 3 * a + b] = frame[a, b]
-    return True
+                        pq[sl, 16 * c + 4 * i + j] = q[c, i, j]
+            if shared:
+                for c in range(3):
+                    c_m[sl, c] = m[c]
+                    for b in range(3):
+                        c_f[sl, c, b] = frame[c, b]
+                c_s[sl, 0] = unit
+                c_s[sl, 1] = far
+                c_s[sl, 2] = skew
+        pre, acc_grid = ray_in_chip(cps, k, origins, dirs, r, world_frame, accuracy, m, unit,
+                                    far, skew, frame, o, d)
+        inverse_direction(d, inv)
+        # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
+        t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root,
+                                           om)
+        if t_in > t_out:
+            continue
+        hit[x] = True
+        for c in range(3):
+            plp[x, LP_OM + c] = om[c]
+            plp[x, LP_INV + c] = inv[c]
+            plp[x, LP_BOX + c] = root[0, c]
+            plp[x, LP_BOX + 3 + c] = root[1, c]
+        plp[x, LP_PADLO] = pre + move_pad
+        plp[x, LP_PADHI] = (pre + move_pad) + depth_pad[1]
+        plp[x, LP_ACC] = acc_grid
+        plp[x, LP_LEAF] = 1.0 if max_depth <= 1 else 0.0
+        pf[x, _UNIT] = unit
+        pf[x, _TENTRY] = t_in
+        for a in range(3):
+            for b in range(3):
+                pf[x, _FRAME + 3 * a + b] = frame[a, b]
 
 
 @njit(**CALL)
@@ -131,29 +140,25 @@ def _lane_normal(g, lane, a, b, pf, x, out):
 
 
 @njit(**CALL)
-def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_frame, bits,
-               guard, accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root,
-               frame, pf, counts, qv, ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s):
-    """Load the next pair whose root box the ray meets into ``lane``; return the pair
-    cursor.
+def _take_pair(lane, next_pair, hit, plp, pq, pair_slot, counts, qv, ls, lp):
+    """Load the next pair whose root box the ray meets into ``lane`` (its set-up from
+    :func:`_setup_pairs`); return the pair cursor.
 
     Pairs whose root box the ray misses count one node and are done.  ``ls[LS_PAIR, lane]``
-    is left at -1 (the lane idle) when no pair is left.  ``m, o, d, inv, om, root``:
-    float scratch.
+    is left at -1 (the lane idle) when no pair is left.
     """
     ls[LS_PAIR, lane] = -1
-    n_pairs = pair_patch.shape[0]
+    n_pairs = hit.shape[0]
     while next_pair < n_pairs:
         x = next_pair
         next_pair += 1
         counts[x, 0] = 1
-        if _setup(cps, pair_patch[x], origins, dirs, pair_ray[x], world_frame, bits, guard,
-                  accuracy, depth_pad, max_depth, widen, q, p, m, o, d, inv, om, root, frame,
-                  pf, x, lp, lane, shared, pair_slot, c_q, c_m, c_f, c_s):
-            for c in range(3):
-                for i in range(4):
-                    for j in range(4):
-                        qv[16 * c + 4 * i + j, lane] = q[c, i, j]
+        if hit[x]:
+            for y in range(LP_ROWS):
+                lp[y, lane] = plp[x, y]
+            sl = pair_slot[x]
+            for y in range(48):
+                qv[y, lane] = pq[sl, y]
             ls[LS_PAIR, lane] = x
             ls[LS_DEPTH, lane] = 0
             ls[LS_IU, lane] = 0
@@ -164,19 +169,20 @@ def _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs, world_
 
 
 @njit(**CALL)
-def _steps(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
-           accuracy, max_results, stages, depth_pad, store, widen, step, pad_step, fast_ok,
-           qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls, counts, overflow,
-           pf, res_i, res_f, q, p, m, o, d, inv, om, root, frame, nrm, pair_slot, c_q, c_m,
-           c_f, c_s, shared, next_pair, active, n_res):
+def _steps(world_frame, guard, max_depth, max_results, stages, depth_pad, store, widen, step,
+           pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
+           counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot, next_pair,
+           active, n_res):
     """The main loop of :func:`search_pairs`, from its state (the arrays, ``next_pair``,
     ``active``, ``n_res``; ``active`` -1 on the first call: load a pair into every lane
     first), until every lane is idle or the result tables ``res_i, res_f`` could not take
     another step's results (at most 4 per lane); returns ``(next_pair, active, n_res)``.
 
     Without numba's runtime (``CALL``): a call from a function that has it passes every
-    array argument as a new reference, and the per-pair call of :func:`_take_pair` (25
-    arrays) then cost 50 atomic reference counts per pair; here none.
+    array argument as a new reference, and the per-pair call of :func:`_take_pair` (then 25
+    arrays) cost 50 atomic reference counts per pair; here none.  (Without them a call
+    still passes each array as its fields: the set-up now runs before, in
+    :func:`_setup_pairs`, and a lane takes a pair through a call of ten arrays.)
     """
     W = LANES
     u = 2.0 ** -53
@@ -184,10 +190,8 @@ def _steps(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, m
         # The first call: a pair into every lane
         active = 0
         for lane in range(W):
-            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
-                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
-                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
+            next_pair = _take_pair(lane, next_pair, hit, plp, pq, pair_slot, counts, qv, ls,
+                                   lp)
             if ls[LS_PAIR, lane] >= 0:
                 active += 1
     cap = res_i.shape[0]
@@ -294,10 +298,8 @@ def _steps(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, m
             x = ls[LS_PAIR, lane]
             counts[x, 0] += 4 * ls[LS_SUBS, lane]
             counts[x, 1] += ls[LS_SUBS, lane]
-            next_pair = _take_pair(lane, next_pair, cps, pair_patch, pair_ray, origins, dirs,
-                                   world_frame, bits, guard, accuracy, depth_pad, max_depth,
-                                   widen, q, p, m, o, d, inv, om, root, frame, pf, counts, qv,
-                                   ls, lp, shared, pair_slot, c_q, c_m, c_f, c_s)
+            next_pair = _take_pair(lane, next_pair, hit, plp, pq, pair_slot, counts, qv, ls,
+                                   lp)
             if ls[LS_PAIR, lane] < 0:
                 active -= 1
         if stages > 1:
@@ -344,7 +346,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         (:func:`lane_workspace`): int32 on the 31-bit datapath, int64 on the 48-bit one.
     shared : bool
         Every ray has the same direction, bit for bit: each patch is prescaled once
-        (:func:`_setup`), with the same results.
+        (:func:`_setup_pairs`), with the same results.
 
     Returns
     -------
@@ -410,30 +412,37 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     frame = np.empty((3, 3))
     nrm = np.empty(3)
     # Per-patch prescales for a shared direction: a slot per distinct patch of these pairs
-    # (by sorting them: the work does not grow with the whole patch set)
-    pair_slot = np.zeros(n_pairs if shared else 0, np.int64)
-    n_cache = 0
+    # (by sorting them: the work does not grow with the whole patch set); else a slot per
+    # pair
+    pair_slot = np.arange(n_pairs)
+    n_slots = n_pairs
     if shared and n_pairs > 0:
+        n_slots = 0
         by_patch = np.argsort(pair_patch)
         for y in range(n_pairs):
             if y > 0 and pair_patch[by_patch[y]] != pair_patch[by_patch[y - 1]]:
-                n_cache += 1
-            pair_slot[by_patch[y]] = n_cache
-        n_cache += 1
-    c_q = np.empty((n_cache, 3, 4, 4), np.int64)
+                n_slots += 1
+            pair_slot[by_patch[y]] = n_slots
+        n_slots += 1
+    n_cache = n_slots if shared else 0
     c_m = np.empty((n_cache, 3))
     c_f = np.empty((n_cache, 3, 3))
     c_s = np.zeros((n_cache, 3))
+    pq = np.empty((n_slots, 48), np.int64)
+    hit = np.zeros(n_pairs, np.bool_)
+    plp = np.empty((n_pairs, LP_ROWS))
+    _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, accuracy,
+                 depth_pad, max_depth, widen, shared, pair_slot, hit, plp, pq, pf, q, p, m, o,
+                 d, inv, om, root, frame, c_m, c_f, c_s)
 
     next_pair = 0
     active = -1     # _steps first loads a pair into every lane
     while True:
         next_pair, active, n_res = _steps(
-            cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
-            accuracy, max_results, stages, depth_pad, store, widen, step, pad_step, fast_ok,
-            qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls, counts, overflow,
-            pf, res_i, res_f, q, p, m, o, d, inv, om, root, frame, nrm, pair_slot, c_q, c_m,
-            c_f, c_s, shared, next_pair, active, n_res)
+            world_frame, guard, max_depth, max_results, stages, depth_pad, store, widen, step,
+            pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
+            counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot, next_pair,
+            active, n_res)
         if active == 0:
             break
         cap *= 2
