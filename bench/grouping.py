@@ -78,8 +78,10 @@ class ReplayHits:
         self.cache = {}
 
     def __call__(self, cp, o, d, cfg=None, bvh=None, threads=None):
+        # (spans passes a PatchSet, older revisions the raw (P, 4, 4, 3) array)
+        pts = getattr(cp, "control_points", cp)
         key = hashlib.sha1(np.ascontiguousarray(o).tobytes() + np.ascontiguousarray(d).tobytes()
-                           + repr(cp.shape).encode()).hexdigest()
+                           + repr(pts.shape).encode()).hexdigest()
         if key not in self.cache:
             self.cache[key] = all_hits(cp, o, d, cfg, bvh=bvh, threads=threads)
         return self.cache[key]
