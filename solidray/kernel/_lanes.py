@@ -65,7 +65,7 @@ def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     passes an array to a compiled call as its fields, and a call of thirty arrays costs
     200-270 ns more than one of one (numba 0.68.1, ``bench/call_cost.py``).  Setting up each
     pair from the lanes' loop through two such calls made a pair at D = 1 cost 440-520 ns,
-    now 260-300 ns (mass-properties rays of plate_many_holes).
+    now 256-300 ns (mass-properties rays of plate_many_holes).
     """
     for x in range(pair_patch.shape[0]):
         k = pair_patch[x]
@@ -182,7 +182,7 @@ def _steps(world_frame, guard, max_depth, max_results, stages, depth_pad, store,
     array argument as a new reference, and the per-pair call of :func:`_take_pair` (then 25
     arrays) cost 50 atomic reference counts per pair; here none.  (Without them a call
     still passes each array as its fields: the set-up now runs before, in
-    :func:`_setup_pairs`, and a lane takes a pair through a call of ten arrays.)
+    :func:`_setup_pairs`, and a lane takes a pair through a call of eight arrays.)
     """
     W = LANES
     u = 2.0 ** -53
@@ -428,7 +428,7 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     c_m = np.empty((n_cache, 3))
     c_f = np.empty((n_cache, 3, 3))
     c_s = np.zeros((n_cache, 3))
-    pq = np.empty((n_slots, 48), np.int64)
+    pq = np.empty((n_slots, 48), qv.dtype)   # (as the lanes: int32 on the 31-bit datapath)
     hit = np.zeros(n_pairs, np.bool_)
     plp = np.empty((n_pairs, LP_ROWS))
     _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, accuracy,
