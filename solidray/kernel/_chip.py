@@ -735,7 +735,6 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
         Bound on the move's rounding, ``2 u (|o| + t |d|)`` per coordinate with a non-zero
         direction component, rounded up (in the ray frame only the third coordinate moves).
     """
-    u = 2.0 ** -53
     for c in range(3):
         lo = q[c, 0, 0]
         hi = lo
@@ -744,8 +743,19 @@ def root_entry(q, o, d, inv, pad_lo, pad_hi0, widen, root, om):
                 v = q[c, i, j]
                 lo = min(lo, v)
                 hi = max(hi, v)
-        root[0, c] = float(lo) - pad_lo
-        root[1, c] = float(hi) + pad_hi0
+        root[0, c] = float(lo)
+        root[1, c] = float(hi)
+    return root_entry_box(o, d, inv, pad_lo, pad_hi0, widen, root, om)
+
+
+@njit(**CALL)
+def root_entry_box(o, d, inv, pad_lo, pad_hi0, widen, root, om):
+    """:func:`root_entry` from the control points' extent already in ``root`` (as floats,
+    rows lo and hi): padded there, then the same."""
+    u = 2.0 ** -53
+    for c in range(3):
+        root[0, c] = root[0, c] - pad_lo
+        root[1, c] = root[1, c] + pad_hi0
     t_in, t_out = slab(root, o, d, inv, widen)
     if t_in > t_out:
         return t_in, t_out, 0.0

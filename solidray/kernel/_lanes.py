@@ -21,7 +21,7 @@ from numba import njit
 
 from .config import NARROW_DATAPATH_BITS
 from ._chip import (CALL, JIT, corner_cross, grown, inverse_direction, pad_table,
-                    patch_in_chip, ray_in_chip, root_entry, slab_widen, world_unit)
+                    patch_in_chip, ray_in_chip, root_entry_box, slab_widen, world_unit)
 from ._simd import (CODE_DESCEND, CODE_FIRST, CODE_RESULTS, CODE_ROWS, LANES,
                     LP_ACC, LP_BOX, LP_INV, LP_LEAF, LP_OM, LP_PADHI, LP_PADLO, LP_ROWS,
                     LS_DEPTH, LS_IU, LS_IV, LS_PAIR, LS_ROWS, LS_SUBS, advance,
@@ -44,7 +44,7 @@ _QUAD_ROWS = np.array([[49 * c + 7 * (3 * (k // 2) + i) + 3 * (k % 2) + j
 @njit(**CALL)
 def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, accuracy,
                  depth_pad, max_depth, widen, shared, pair_slot, hit, plp, pq, pf, q, p, m, o,
-                 d, inv, om, root, frame, c_m, c_f, c_s):
+                 d, inv, om, root, frame, c_m, c_f, c_s, c_e):
     """Prescale every pair, as :func:`_chip.intersect_pair` and the start of ``search``,
     before the lanes start.
 
@@ -59,7 +59,10 @@ def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     (:func:`_chip.patch_in_chip`, which depends on the patch and the direction only) is
     computed once, at its slot ``pair_slot[x]`` (one per patch) of ``pq``, ``c_m`` (S, 3),
     ``c_f`` (S, 3, 3) and ``c_s`` (S, 3: unit, far, skew; unit 0 while the slot is empty):
-    the same bits as computing it for every pair.  Otherwise ``pair_slot[x]`` is x.
+    the same bits as computing it for every pair.  Otherwise ``pair_slot[x]`` is x.  Either
+    way ``c_e`` (S, 6) keeps the slot's control-point extent (lo then hi, as floats, exact),
+    from which :func:`_chip.root_entry_box` builds each pair's root box (30-40 ns a pair
+    less than :func:`_chip.root_entry` taking the extent of the 48 points again).
 
     The set-up runs here, all pairs in one loop, and a lane only copies a pair's: numba
     passes an array to a compiled call as its fields, and a call of thirty arrays costs
@@ -74,9 +77,6 @@ def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         if shared and c_s[sl, 0] != 0.0:
             for c in range(3):
                 m[c] = c_m[sl, c]
-                for i in range(4):
-                    for j in range(4):
-                        q[c, i, j] = pq[sl, 16 * c + 4 * i + j]
                 for b in range(3):
                     frame[c, b] = c_f[sl, c, b]
             unit = c_s[sl, 0]
@@ -86,9 +86,15 @@ def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
             unit, far, skew = patch_in_chip(cps, k, dirs, r, world_frame, bits, guard, q, p,
                                             m, frame)
             for c in range(3):
+                lo = q[c, 0, 0]
+                hi = lo
                 for i in range(4):
                     for j in range(4):
                         pq[sl, 16 * c + 4 * i + j] = q[c, i, j]
+                        lo = min(lo, q[c, i, j])
+                        hi = max(hi, q[c, i, j])
+                c_e[sl, c] = float(lo)
+                c_e[sl, 3 + c] = float(hi)
             if shared:
                 for c in range(3):
                     c_m[sl, c] = m[c]
@@ -101,8 +107,11 @@ def _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
                                     far, skew, frame, o, d)
         inverse_direction(d, inv)
         # Root box and the entry point (search(): pad_hi[0] = pre + depth_pad[0])
-        t_in, t_out, move_pad = root_entry(q, o, d, inv, pre, pre + depth_pad[0], widen, root,
-                                           om)
+        for c in range(3):
+            root[0, c] = c_e[sl, c]
+            root[1, c] = c_e[sl, 3 + c]
+        t_in, t_out, move_pad = root_entry_box(o, d, inv, pre, pre + depth_pad[0], widen, root,
+                                               om)
         if t_in > t_out:
             continue
         hit[x] = True
@@ -428,12 +437,13 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     c_m = np.empty((n_cache, 3))
     c_f = np.empty((n_cache, 3, 3))
     c_s = np.zeros((n_cache, 3))
+    c_e = np.empty((n_slots, 6))
     pq = np.empty((n_slots, 48), qv.dtype)   # (as the lanes: int32 on the 31-bit datapath)
     hit = np.zeros(n_pairs, np.bool_)
     plp = np.empty((n_pairs, LP_ROWS))
     _setup_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, accuracy,
                  depth_pad, max_depth, widen, shared, pair_slot, hit, plp, pq, pf, q, p, m, o,
-                 d, inv, om, root, frame, c_m, c_f, c_s)
+                 d, inv, om, root, frame, c_m, c_f, c_s, c_e)
 
     next_pair = 0
     active = -1     # _steps first loads a pair into every lane
