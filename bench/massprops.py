@@ -4,7 +4,7 @@
                               [--threads T] [--fit REL] [MODEL ...]
     python bench/massprops.py --depths [--tolerance 1e-6] [--max-rays 60000] [MODEL ...]
     python bench/massprops.py --flatten-ab 3 [--tolerance 1e-6] [MODEL ...]
-    python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL ...]
+    python bench/massprops.py --estimate-parts [--tolerance 1e-6] [--max-rays N] [MODEL or FILE.step ...]
     python bench/massprops.py --leaf-errors FINE [--tolerance 1e-6] [MODEL ...]
     python bench/massprops.py --unmodelled-groups [--tolerance 1e-6] [MODEL or FILE.step ...]
     python bench/massprops.py --leaf-reference KIND [--sample 20] [MODEL or FILE.step ...]
@@ -82,6 +82,14 @@ from solidray.massprops import mass_properties  # noqa: E402
 from solidray.tolerances import fit_tolerance_rel  # noqa: E402
 
 REF = json.loads((ROOT / "models" / "reference.json").read_text())
+
+
+def _model_path(name):
+    """A models/ part's STEP file by its name in reference.json, or ``name`` itself as a
+    path when it names a STEP file (.step / .stp in any case)."""
+    if Path(name).suffix.lower() in (".step", ".stp"):
+        return Path(name)
+    return ROOT / "models" / REF["models"][name]["file"]
 
 
 def errors(p, name, diag):
@@ -207,8 +215,9 @@ def estimate_parts(names, tol, max_rays, threads, fine=40, sample=200):
     pw = np.repeat(gw, fine) * np.tile(gw, fine)
     rng = np.random.default_rng(0)
     for name in names:
-        frame, cast, q = _mp._quadrature(ROOT / "models" / REF["models"][name]["file"], tol,
-                                         max_rays=max_rays, threads=threads)
+        path = _model_path(name)
+        frame, cast, q = _mp._quadrature(path, tol, max_rays=max_rays, threads=threads)
+        name = Path(name).stem[:18] if name not in REF["models"] else name
         imax = _mp._moment_scales(q.moments, frame, False)[4]
 
         def inertia(dm):
@@ -290,8 +299,7 @@ def unmodelled_groups(names, tol, max_rays, threads):
     print(f"tolerance {tol:g}; cells tested that no kink or fold model fits, by the number "
           f"of structure groups of their rays (-1: holds an inconsistent ray)")
     for name in names:
-        path = Path(name) if name.endswith((".step", ".stp")) else (
-            ROOT / "models" / REF["models"][name]["file"])
+        path = _model_path(name)
         groups, smallest = collections.Counter(), collections.Counter()
         correct = _mp._singular_corrections
 
@@ -359,8 +367,7 @@ def leaf_reference(names, tol, kind, sample, max_rays, threads, seed=1):
           f"each against an independent reference of its volume moment")
     rng = np.random.default_rng(seed)
     for name in names:
-        path = Path(name) if name.endswith((".step", ".stp")) else (
-            ROOT / "models" / REF["models"][name]["file"])
+        path = _model_path(name)
         frame, cast, q = _mp._quadrature(path, tol, max_rays=max_rays, threads=threads)
         lv, ci, cj, nx, ny = q.leaves
         kinds = np.where(q.leaf_hidden, "hidden structure", np.where(
