@@ -868,11 +868,22 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     return out_i, out_f, cnt, n_pairs
 
 
+#: The most worker threads a call accepts.  The output never depends on the count, and
+#: the work is cut into blocks of a fixed minimum size whatever it is, so more threads
+#: than cores only idle; but each is an OS thread with its own stack, and a count far
+#: beyond any machine's cores (``--threads 100000``) is a typing error, refused.
+THREADS_MAX = 1024
+
+
 def _n_threads(threads):
+    """The thread count to use: ``threads``, or every core for None (a ValueError unless
+    an integer from 1 to :data:`THREADS_MAX`)."""
     if threads is None:
         threads = os.cpu_count() or 1
-    if not isinstance(threads, (int, np.integer)) or threads < 1:
+    if not isinstance(threads, (int, np.integer)) or isinstance(threads, bool) or threads < 1:
         raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if threads > THREADS_MAX:
+        raise ValueError(f"threads must be at most {THREADS_MAX}, got {threads}")
     return int(threads)
 
 

@@ -1706,8 +1706,10 @@ def _make_caster(solid: _Solid1, config: KernelConfig, refine: bool, threads,
             # (as many blocks of at most `block` rays as that takes, rounded up to a
             # multiple of the threads, all of about one size: a last short block left
             # one thread idle while the other cast a whole one)
+            # (never below _SPLIT_MIN rays a block: more threads than that allows would
+            # each get a few rays and spend their time on the blocks' set-up)
             nblk = -(-n // block)
-            nblk = -(-nblk // nt) * nt
+            nblk = min(-(-nblk // nt) * nt, max(nblk, n // _SPLIT_MIN))
             size = -(-n // nblk)
             bounds = [(s, min(s + size, n)) for s in range(0, n, size)]
             # Each block writes its rows into the whole cast's arrays, on its thread
@@ -3058,8 +3060,8 @@ def _correct(ray_l, sigf, Tf, cells, kids, gx, gw, foot=None, face_planar=None,
                                      face_planar=face_planar)
 
     # Each cell's correction is its own: blocks of cells on the threads give the same bits
-    nt = 1 if threads is None else int(threads)
-    if nt < 2 or m < 2 * _CORRECT_BLOCK_MIN:
+    nt = 1 if threads is None else min(int(threads), m // _CORRECT_BLOCK_MIN)
+    if nt < 2:
         return run(0, m)
     cuts = [m * i // nt for i in range(nt + 1)]
     with ThreadPoolExecutor(nt) as pool:

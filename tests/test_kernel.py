@@ -427,6 +427,16 @@ def test_deterministic_across_threads_and_chunks():
     assert np.all(np.diff(a.t_in)[same] >= 0)
 
 
+def test_thread_counts_are_checked():
+    from solidray.allhits import THREADS_MAX
+    P, o, d = bulged_patch()[None], [[0.5, 0.5, 1.0]], [[0, 0, -1.0]]
+    for bad, words in [(0, "positive"), (True, "positive"), (1.5, "positive"),
+                       (THREADS_MAX + 1, "at most")]:
+        with pytest.raises(ValueError, match=words):
+            all_hits(P, o, d, threads=bad)
+    assert len(all_hits(P, o, d, threads=THREADS_MAX)) == len(all_hits(P, o, d, threads=1))
+
+
 def test_direction_length_does_not_matter():
     P = bulged_patch(bulge=0.5)
     o = [[0.4, 0.6, 2.0]]

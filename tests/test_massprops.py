@@ -1290,6 +1290,27 @@ def test_cli_tolerance_and_density_out_of_range(commands, argv, words, capsys):
     assert len(err) == 1 and words in err[0], err
 
 
+def test_cli_absurd_thread_count(commands, capsys):
+    # (session 19: --threads 100000 cut every cast into one-ray blocks on as many threads
+    # and ran past two minutes on a 0.6 s part)
+    rc = commands(["massprops", str(MODELS / "cone.step"), "--threads", "100000"])
+    cap = capsys.readouterr()
+    assert rc == 2 and cap.out == ""
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and "threads must be at most" in err[0], err
+
+
+def test_more_threads_than_work_keeps_the_bits(cube_run):
+    """Far more threads than cores or blocks: the casts' and corrections' blocks keep
+    their minimum sizes (few threads get work), and the bits are those of one thread."""
+    P, _ = cube_run
+    a = mass_properties(P, 1e-2, threads=1).total
+    b = mass_properties(P, 1e-2, threads=64).total
+    assert b.rays == a.rays and b.volume == a.volume
+    assert np.array_equal(b.inertia, a.inertia)
+    assert np.array_equal(b.error_estimate["inertia"], a.error_estimate["inertia"])
+
+
 def test_api_options_are_checked(cube_run):
     P, _ = cube_run
     for kw, words in [(dict(max_rays=0), "max_rays"), (dict(max_rays=1.5), "max_rays"),
