@@ -1591,8 +1591,17 @@ def _file_unit(reader):
 
 
 def _label_name(label) -> str:
+    """The XCAF label's name, or "" where it has none.
+
+    OCP's ``FindAttribute`` dereferences a null handle when the label has no such
+    attribute (a segmentation fault, not False: an Autodesk Inventor 2020 file whose
+    solids are sub-shapes of their part without names of their own), so it is asked only
+    after ``IsAttribute`` says the name is there."""
+    gid = TDataStd_Name.GetID_s()
+    if label.IsNull() or not label.IsAttribute(gid):
+        return ""
     attr = TDataStd_Name()
-    if label.FindAttribute(TDataStd_Name.GetID_s(), attr):
+    if label.FindAttribute(gid, attr):
         return _one_line(attr.Get().ToExtString())
     return ""
 

@@ -3369,12 +3369,17 @@ def _prepare(source, solid, tolerance):
             warnings.append(f"solid {solid!r} names {len(idx)} solids; all of them are "
                             f"computed (give an assembly path to take one: "
                             f"{', '.join(repr(getattr(model.solids[i], 'path', '')) for i in idx)})")
+        # A name several solids share (the two bodies of one part, two instances of one
+        # product) labels each by its assembly path instead, which is unique
+        shared = {n for n in names if names.count(n) > 1}
         out = []
         for i in idx:
             sm = model.solid_model(i)
             fe = np.array([(f.fit_error, getattr(f, "edge_gap", 0.0)) for f in sm.faces],
                           float).reshape(-1, 2)
-            out.append((names[i], sm, sm.patches, fe))
+            label = (getattr(model.solids[i], "path", "") or names[i]
+                     if names[i] in shared else names[i])
+            out.append((label, sm, sm.patches, fe))
         # each solid's fit tolerance relative to its own diagonal, as it was fitted
         fit_rel = [float(sm.tolerance) / float(sm.length_scale)
                    if hasattr(sm, "tolerance") and hasattr(sm, "length_scale") else None

@@ -756,3 +756,47 @@ def test_shared_freeform_screw():
     assert types.count("cone") == 2 and types.count("cylinder") == 10
     for f in m.faces:
         assert dense_face_error(m, f) <= m.tolerance
+
+
+def test_label_without_a_name_is_unnamed():
+    # (session 19: OCP's FindAttribute on a label without the attribute dereferences a null
+    # handle; an Autodesk Inventor 2020 file whose two bodies are sub-shapes of their part
+    # with no names of their own killed the import with a segmentation fault)
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDF import TDF_TagSource
+    from OCP.TDocStd import TDocStd_Document
+    from solidray.cad_import import _label_name
+    doc = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
+    assert _label_name(TDF_TagSource.NewChild_s(doc.Main())) == ""
+
+
+def test_bodies_of_one_part_are_told_apart(tmp_path):
+    """Two disjoint bodies in one part (one product, one shape representation): both
+    load, with paths that differ, and mass_properties labels each by its path, since
+    they share the part's name."""
+    import cadquery as cq
+    from OCP.Interface import Interface_Static
+    from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
+    from solidray.massprops import mass_properties
+    a = cq.Solid.makeBox(10, 10, 10)
+    b = cq.Solid.makeBox(5, 5, 5, cq.Vector(20, 0, 0))
+    path = tmp_path / "two_bodies.step"
+    # (OCCT writes a compound as an assembly of one product per body, each named, unless
+    # told not to; a global setting, restored)
+    w = STEPControl_Writer()
+    keep = Interface_Static.IVal_s("write.step.assembly")
+    try:
+        assert Interface_Static.SetIVal_s("write.step.assembly", 0)
+        w.Transfer(cq.Compound.makeCompound([a, b]).wrapped, STEPControl_AsIs)
+        w.Write(str(path))
+    finally:
+        Interface_Static.SetIVal_s("write.step.assembly", keep)
+    assert path.read_text().count("MANIFOLD_SOLID_BREP") == 2
+    assert path.read_text().count("PRODUCT(") == 1
+    m = load_step(path)
+    assert len(m.solids) == 2
+    assert m.solids[0].name == m.solids[1].name
+    assert m.solids[0].path != m.solids[1].path
+    r = mass_properties(m, 1e-3)
+    assert [s.name for s in r.solids] == [s.path for s in m.solids]
+    assert sorted(s.volume for s in r.solids) == pytest.approx([125.0, 1000.0], rel=1e-3)
