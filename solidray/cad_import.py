@@ -75,8 +75,8 @@ from OCP.TDataStd import TDataStd_Name
 from OCP.TDF import TDF_Label, TDF_LabelSequence
 from OCP.TDocStd import TDocStd_Document
 from OCP.TopAbs import (TopAbs_FACE, TopAbs_IN, TopAbs_FORWARD, TopAbs_REVERSED,
-                        TopAbs_SHELL, TopAbs_SOLID, TopAbs_WIRE)
-from OCP.TopExp import TopExp_Explorer
+                        TopAbs_EDGE, TopAbs_SHELL, TopAbs_SOLID, TopAbs_WIRE)
+from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS
 from OCP.UnitsMethods import UnitsMethods_LengthUnit_Millimeter
@@ -1106,14 +1106,14 @@ def edge_gap(edge, c2d, surf, small) -> float:
     distance to the nearest point of C (a pcurve running the other way, as on a face whose
     orientation OCCT's reader repaired with an edge tolerance as long as the edge, is as
     close to C as it looks); an edge that is not SameParameter gets its OCCT tolerance,
-    which bounds the distance, and a degenerate one (a pole) 0.
+    which bounds the distance, and a degenerate one (a pole) :func:`pole_spread`.
 
     A CAD system may leave its faces apart by up to its edge tolerance (a sewn model's
     1e-2 mm, say) and still call the solid closed: the solid is then only defined to
     about that gap times its faces' area, which the mass properties must charge.
     """
     if BRep_Tool.Degenerated_s(edge):
-        return 0.0
+        return pole_spread(edge, c2d, surf)
     if not BRep_Tool.SameParameter_s(edge):
         return float(BRep_Tool.Tolerance_s(edge))
     curve = BRepAdaptor_Curve(edge)
@@ -1135,6 +1135,50 @@ def edge_gap(edge, c2d, surf, small) -> float:
                     best = min(best, math.sqrt(ext.SquareDistance(k)))
             dist[i] = min(dist[i], best)
     return float(dist.max())
+
+
+def pole_spread(edge, c2d, surf) -> float:
+    """Largest distance (mm) from a degenerate edge's vertex of the face's boundary along
+    the edge's pcurve, S(p(t)) at ``EDGE_GAP_SAMPLES`` equally spaced t.
+
+    A degenerate edge stands for a pole, where the face's boundary shrinks to the vertex:
+    the distance is then round-off.  A file can call a real edge degenerate (a FreeCAD
+    export's blind hole whose top circle, of radius 0.52 mm, is marked so, with no face
+    to close the hole): OCCT's topology then calls the shell closed, and the face's
+    boundary there is a curve that no other face meets.
+    """
+    p = np.array(BRep_Tool.Pnt_s(TopExp.FirstVertex_s(edge)).Coord(), dtype=np.float64)
+    t = np.linspace(c2d.FirstParameter(), c2d.LastParameter(), EDGE_GAP_SAMPLES)
+    return float(np.linalg.norm(surf(_pcurve_points(c2d, t)) - p, axis=1).max())
+
+
+def false_pole(solid, scale):
+    """The worst degenerate edge of ``solid`` that is not a point, or None.
+
+    A degenerate edge whose face's boundary reaches farther from its vertex
+    (:func:`pole_spread`) than ``tolerances.POLE_OPEN_REL`` of ``scale`` (the solid's
+    diagonal, mm) leaves the shell open there, whatever OCCT's topology says.  (Not the
+    vertex's tolerance: OCCT's reader widens it to cover the spread, to 0.52 mm on the
+    file that showed this.)
+
+    Returns
+    -------
+    None, or (spread (mm), surface type of the face)
+    """
+    worst = None
+    for f in _explore(solid, TopAbs_FACE):
+        face = TopoDS.Face_s(f)
+        edges = [TopoDS.Edge_s(e) for e in _explore(face, TopAbs_EDGE)]
+        edges = [e for e in edges if BRep_Tool.Degenerated_s(e)]
+        if not edges:
+            continue
+        ad = BRepAdaptor_Surface(face)
+        surf = surface_evaluator(ad)
+        for e in edges:
+            spread = pole_spread(e, BRepAdaptor_Curve2d(e, face), surf)
+            if spread > tolerances.POLE_OPEN_REL * scale and (worst is None or spread > worst[0]):
+                worst = (spread, SURFACE_TYPES.get(ad.GetType(), "other"))
+    return worst
 
 
 def face_patches(face, tol, snap=None):
@@ -1701,6 +1745,18 @@ def _solid_is_closed(solid) -> bool:
     return all(BRep_Tool.IsClosed_s(sh) for sh in _explore(solid, TopAbs_SHELL))
 
 
+def open_shell_reason(solid) -> str:
+    """Why the shell of ``solid`` bounds no volume, or ``''``: free edges (an edge on one
+    face only), or a degenerate edge that is not a point (:func:`false_pole`)."""
+    if not _solid_is_closed(solid):
+        return "free edges"
+    pole = false_pole(solid, length_scale(_bbox_corners([solid])))
+    if pole is not None:
+        return (f"an edge the file calls degenerate, a pole, of a {pole[1]} face is a "
+                f"curve reaching {pole[0]:.3g} mm from its vertex")
+    return ""
+
+
 def _inside_out(solid) -> bool:
     """OCCT's standard test: the point at infinity classifies as IN."""
     cls = BRepClass3d_SolidClassifier(solid)
@@ -1843,8 +1899,9 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         warnings.append(f"file declares several length units {units}; all converted to mm")
     good = []
     for it in items:
-        if not _solid_is_closed(it.shape):
-            warnings.append(f"{it.path}: skipped a solid whose shell is open (free edges)")
+        why = open_shell_reason(it.shape)
+        if why:
+            warnings.append(f"{it.path}: skipped a solid whose shell is open ({why})")
         else:
             good.append(it)
     if not good:

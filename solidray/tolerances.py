@@ -226,6 +226,22 @@ REPAIR_ATTEMPTS = 2
 #: changes a smooth integrand by a relative ~1e-7.
 NUDGE_REL = 1e-7
 
+#: A degenerate edge (a pole) whose face's boundary reaches farther than this fraction of
+#: the solid's diagonal from its vertex is a real edge the file has mislabelled, and the
+#: shell is open there
+#: (``cad_import.false_pole``: the solid is skipped, as one with free edges is); nearer,
+#: the spread is charged as an edge gap (the 'gaps' term).  1e-6: a pole is a point to
+#: round-off (measured: at most 1e-11 mm, models/cone.step's apex, on models/ and
+#: shared/step), and a hole narrower than 1e-6 of the solid is below what the default
+#: tolerance resolves.  Found on a FreeCAD (OCCT 7.1) export of a drawing pin, whose blind
+#: hole's 0.52 mm top circle is marked degenerate, with no face closing the hole (3.7e-2
+#: of the solid; OCCT's reader widened the vertex's tolerance to 0.52 mm to match, and
+#: BRepCheck passes it): the rays into the hole crossed the surface inconsistently, and
+#: whether the share of the plane they covered passed MASSPROPS_INCONSISTENT_AREA
+#: depended on the refinement (refused at 0.055 in one run, 0.31 of the rays inconsistent
+#: and a result of +-90 mm^3 on 1.8 in another).
+POLE_OPEN_REL = 1e-6
+
 #: Neighbouring patches of a patch set meet to within round-off: a polished root up to
 #: this fraction of the length scale beyond a patch's edge still counts as on the patch
 #: (1e-12: far above float64 evaluation error ~1e-15, far below any real crack).  A model

@@ -770,6 +770,68 @@ def test_label_without_a_name_is_unnamed():
     assert _label_name(TDF_TagSource.NewChild_s(doc.Main())) == ""
 
 
+def test_a_degenerate_edge_that_is_a_curve_opens_the_shell():
+    """A file can mark a real edge degenerate (a FreeCAD export of a drawing pin: its blind
+    hole's 0.52 mm top circle, no face closing the hole; OCCT's topology and BRepCheck
+    call the shell closed): the solid is open, while the real poles of a sphere are not.
+    Built here: a box with a blind hole, the hole's ceiling face taken away and its circle
+    flagged degenerate."""
+    import cadquery as cq
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepAdaptor import BRepAdaptor_Curve2d
+    from OCP.BRepCheck import BRepCheck_Analyzer
+    from OCP.BRepGProp import BRepGProp
+    from OCP.GeomAbs import GeomAbs_Plane
+    from OCP.GProp import GProp_GProps
+    from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE
+    from OCP.TopoDS import TopoDS, TopoDS_Shell, TopoDS_Solid
+    from solidray import cad_import as ci
+
+    def area(f):
+        p = GProp_GProps()
+        BRepGProp.SurfaceProperties_s(f, p)
+        return p.Mass()
+
+    r = 1.5
+    box = cq.Workplane().box(10, 10, 4).faces("<Z").workplane().hole(2 * r, 2).val()
+    faces = [TopoDS.Face_s(f) for f in ci._explore(box.wrapped, TopAbs_FACE)]
+    ceiling = [f for f in faces if abs(area(f) - math.pi * r * r) < 1e-9]
+    assert len(ceiling) == 1
+    b = BRep_Builder()
+    shell = TopoDS_Shell()
+    b.MakeShell(shell)
+    for f in faces:
+        if not f.IsSame(ceiling[0]):
+            b.Add(shell, f)
+    for e in ci._explore(ceiling[0], TopAbs_EDGE):
+        b.Degenerated(TopoDS.Edge_s(e), True)
+    solid = TopoDS_Solid()
+    b.MakeSolid(solid)
+    b.Add(solid, shell)
+    assert ci._solid_is_closed(solid) and BRepCheck_Analyzer(solid).IsValid()  # OCCT's view
+    why = ci.open_shell_reason(solid)
+    # the circle's farthest point from its vertex: a diameter
+    assert "degenerate" in why and "cylinder face" in why and "reaching 3 mm" in why
+    # and where a face meets such an edge, its gap is charged as that distance
+    wall = [f for f in faces if BRepAdaptor_Surface(f).GetType() != GeomAbs_Plane]
+    gaps = []
+    for f in wall:
+        surf = ci.surface_evaluator(BRepAdaptor_Surface(f))
+        for e in ci._explore(f, TopAbs_EDGE):
+            e = TopoDS.Edge_s(e)
+            gaps.append(ci.edge_gap(e, BRepAdaptor_Curve2d(e, f), surf, 1e-9))
+    assert max(gaps) == pytest.approx(2 * r, rel=1e-9)
+    # the two poles of a sphere are points: nothing to report, nothing to charge
+    sphere = cq.Solid.makeSphere(7.0).wrapped
+    assert ci.open_shell_reason(sphere) == ""
+    for f in ci._explore(sphere, TopAbs_FACE):
+        f = TopoDS.Face_s(f)
+        surf = ci.surface_evaluator(BRepAdaptor_Surface(f))
+        for e in ci._explore(f, TopAbs_EDGE):
+            e = TopoDS.Edge_s(e)
+            assert ci.edge_gap(e, BRepAdaptor_Curve2d(e, f), surf, 1e-9) < 1e-12
+
+
 def test_bodies_of_one_part_are_told_apart(tmp_path):
     """Two disjoint bodies in one part (one product, one shape representation): both
     load, with paths that differ, and mass_properties labels each by its path, since
