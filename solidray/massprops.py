@@ -3573,12 +3573,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         if not q.converged:
             budget = tolerances.MASSPROPS_MAX_RAYS if max_rays is None else max_rays
             ratio = {k: ee[k] / (tolerance * refs[k]) for k in over}
-            by = ", ".join(f"{k.replace('_', ' ')} {r:.0f}x" if r >= 10 else
-                           f"{k.replace('_', ' ')} {r:.2g}x" for k, r in ratio.items())
-            warnings.append(f"{name}: the quadrature stopped at the ray budget ({q.rays} rays "
-                            f"of max_rays {budget}) before its error estimate met the "
-                            f"tolerance" + (f" ({by} the tolerance)" if by else "")
-                            + "; raise max_rays (--max-rays) or the tolerance")
+            warnings.append(_budget_warning(name, q.rays, budget, ratio))
         if q.converged and over:
             msg = f"{name}: the error estimate of {', '.join(over)} exceeds the tolerance"
             share = max(ee["terms"]["fit"][k] / (tolerance * refs[k]) for k in over)
@@ -3615,6 +3610,24 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
 #: Rays per side of the grid that looks for overlapping solids, and the most pairs checked.
 _OVERLAP_GRID = 24
 _OVERLAP_PAIRS = 100
+
+
+def _budget_warning(name, rays, budget, ratio) -> str:
+    """The warning of a solid whose quadrature stopped at the ray budget; ``ratio`` maps
+    each quantity whose estimate exceeds the tolerance to estimate / tolerance.  With none
+    over it, what stopped short is the quadrature's own share of the tolerance (what the
+    fit and gaps terms leave, less ``MASSPROPS_BUDGET_MARGIN``) or the cells that are split
+    regardless, where structure could hide between the rays: the estimates are within the
+    tolerance but the result is not certified."""
+    head = f"{name}: the quadrature stopped at the ray budget ({rays} rays of max_rays {budget})"
+    tail = "; raise max_rays (--max-rays) or the tolerance"
+    if not ratio:
+        return (head + " with its error estimates within the tolerance, but before its "
+                "quadrature term met its share of the tolerance or every cell where "
+                "structure could hide between the rays was split" + tail)
+    by = ", ".join(f"{k.replace('_', ' ')} {r:.0f}x" if r >= 10 else
+                   f"{k.replace('_', ' ')} {r:.2g}x" for k, r in ratio.items())
+    return head + f" before its error estimate met the tolerance ({by} the tolerance)" + tail
 
 
 def _overlap_warnings(parts, results, tolerance, threads) -> list:

@@ -730,6 +730,18 @@ def test_fit_tolerance_follows_the_mass_tolerance():
     assert "--max-rays" in w
 
 
+def test_budget_warning_with_estimates_within_the_tolerance():
+    # (a helper's STEP sweep: a Fusion 360 body stopped at the budget with every estimate
+    # below the tolerance, its forced splits unfinished, and the warning said its estimate
+    # had not met the tolerance, with no factor)
+    from solidray.massprops import _budget_warning
+    w = _budget_warning("body", 1_001_737, 1_000_000, {})
+    assert "within the tolerance" in w and "before its error estimate met" not in w
+    assert "max_rays 1000000" in w and "--max-rays" in w
+    w = _budget_warning("body", 10, 5, {"volume": 3.4, "inertia": 12.0})
+    assert "volume 3.4x, inertia 12x the tolerance" in w
+
+
 def test_volume_only_is_cheaper(cube_run):
     P, _ = cube_run
     full = mass_properties(P, 1e-3)
