@@ -282,6 +282,10 @@ class Model:
     _occt_solids: list = field(default=None, repr=False, compare=False)
     _trim: tuple = field(default=None, repr=False, compare=False)
     _band: tuple = field(default=None, repr=False, compare=False)
+    #: The ``solid`` the model was loaded with (None: every closed solid), and the names
+    #: of every closed solid of the file, loaded or not.
+    selection: object = None
+    all_solid_names: list = None
 
     def __getstate__(self):
         # OCCT handles do not pickle: ship the numpy data only
@@ -1838,7 +1842,25 @@ def _bbox_corners(shapes):
     return np.array([[x0, y0, z0], [x1, y1, z1]])
 
 
-def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERANCE_REL):
+def select_solids(names, wanted, paths) -> list:
+    """Indices of the solids ``wanted`` names: None (all), an index, or a name or an
+    assembly path (every solid that has it).  A ``ValueError`` says what is wrong."""
+    if wanted is None:
+        return list(range(len(names)))
+    if isinstance(wanted, (bool, np.bool_)):
+        raise ValueError(f"solid must be a name, an assembly path or an index, got {wanted!r}")
+    if isinstance(wanted, (int, np.integer)):
+        if not 0 <= wanted < len(names):
+            raise ValueError(f"no solid {wanted}: the model has {len(names)}")
+        return [int(wanted)]
+    hit = [i for i, (n, p) in enumerate(zip(names, paths)) if wanted in (n, p)]
+    if not hit:
+        raise ValueError(f"no solid named {wanted!r}; solids: {', '.join(names)}")
+    return hit
+
+
+def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERANCE_REL,
+              solid=None):
     """Read a STEP file into solids, faces, trim loops and bicubic patches (mm).
 
     Parameters
@@ -1850,6 +1872,10 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         properties are relative to each solid, so a 10 mm screw in a 5 m assembly is fitted
         to 1e-8 of 10 mm, not of 5 m).
     relative_tolerance : float
+    solid : str or int, optional
+        Fit only the solids this names (:func:`select_solids`: a name, an assembly path,
+        or an index among the file's closed solids); the others are not converted (the
+        model's ``length_scale`` is still the whole file's).  Default: every solid.
 
     Returns
     -------
@@ -1909,13 +1935,15 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         raise CadImportError(f"{path}: no closed solid in the file ({_one_line(what)})")
 
     scale = length_scale(_bbox_corners([it.shape for it in good]))
+    all_names = [it.name for it in good]
+    chosen = [good[i] for i in select_solids(all_names, solid, [it.path for it in good])]
     rel = None if tolerance is not None else float(relative_tolerance)
     t = float(tolerance) if tolerance is not None else rel * scale
     if not (t > 0.0 and math.isfinite(t)):
         raise CadImportError(f"{path}: fit tolerance must be positive, got {t}")
 
     solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
-    for it in good:
+    for it in chosen:
         # Compute this solid's fit tolerance: relative to its own size
         own_scale = length_scale(_bbox_corners([it.shape]))
         tol = float(tolerance) if tolerance is not None else rel * own_scale
@@ -1985,7 +2013,8 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
                  tolerance=max(s.tolerance for s in solids), solids=solids, faces=faces,
                  patches=PatchSet.concatenate(sets), warnings=warnings,
                  seconds=time.perf_counter() - t_start, length_scale=scale,
-                 relative_tolerance=rel, _occt_faces=occt_faces, _occt_solids=occt_solids)
+                 relative_tolerance=rel, _occt_faces=occt_faces, _occt_solids=occt_solids,
+                 selection=solid, all_solid_names=all_names)
 
 
 def _convert_solid(item, tol):

@@ -200,12 +200,9 @@ def run(args) -> int:
     import sys
 
     from .cad_import import load_step
-    from .massprops import _select
-    model = load_step(args.file)
-    idx = 0
-    if args.solid is not None:
-        idx = _select([s.name for s in model.solids], args.solid,
-                      [s.path for s in model.solids])[0]
+    from .massprops import _model_selection
+    model = load_step(args.file, solid=args.solid)
+    idx = _model_selection(model, args.solid)[0]
     try:
         tols = tuple(float(x) for x in args.tolerances.split(","))
     except ValueError:

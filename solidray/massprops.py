@@ -3357,21 +3357,25 @@ def _prepare(source, solid, tolerance):
     if from_path:
         from .cad_import import load_step
         t0 = time.perf_counter()
-        source = load_step(source, relative_tolerance=tolerances.fit_tolerance_rel(tolerance))
+        # (only the solids asked for are fitted)
+        source = load_step(source, relative_tolerance=tolerances.fit_tolerance_rel(tolerance),
+                           solid=solid)
         import_s = time.perf_counter() - t0
     if hasattr(source, "patches") and hasattr(source, "solids") and hasattr(source, "solid_model"):
         model = source
         file = getattr(model, "path", None)
         warnings += list(getattr(model, "warnings", []))
         names = [s.name for s in model.solids]
-        idx = _select(names, solid, [getattr(s, "path", s.name) for s in model.solids])
+        idx = _model_selection(model, solid)
         if isinstance(solid, str) and len(idx) > 1:
             warnings.append(f"solid {solid!r} names {len(idx)} solids; all of them are "
                             f"computed (give an assembly path to take one: "
                             f"{', '.join(repr(getattr(model.solids[i], 'path', '')) for i in idx)})")
         # A name several solids share (the two bodies of one part, two instances of one
         # product) labels each by its assembly path instead, which is unique
-        shared = {n for n in names if names.count(n) > 1}
+        # (among every solid of the file, loaded or not)
+        everyone = getattr(model, "all_solid_names", None) or names
+        shared = {n for n in everyone if everyone.count(n) > 1}
         out = []
         for i in idx:
             sm = model.solid_model(i)
@@ -3415,18 +3419,22 @@ def _coarse_fit_note(fit_rel) -> str:
 
 
 def _select(names, wanted, paths):
-    if wanted is None:
-        return list(range(len(names)))
-    if isinstance(wanted, (bool, np.bool_)):
-        raise ValueError(f"solid must be a name, an assembly path or an index, got {wanted!r}")
-    if isinstance(wanted, (int, np.integer)):
-        if not 0 <= wanted < len(names):
-            raise ValueError(f"no solid {wanted}: the model has {len(names)}")
-        return [int(wanted)]
-    hit = [i for i, (n, p) in enumerate(zip(names, paths)) if wanted in (n, p)]
-    if not hit:
-        raise ValueError(f"no solid named {wanted!r}; solids: {', '.join(names)}")
-    return hit
+    from .cad_import import select_solids
+    return select_solids(names, wanted, paths)
+
+
+def _model_selection(model, wanted) -> list:
+    """Indices into ``model.solids`` of the solids ``wanted`` names: all of them where the
+    model was loaded with that selection (``load_step(..., solid=wanted)``)."""
+    loaded = getattr(model, "selection", None)
+    if wanted is None or (loaded is not None and _same_selection(loaded, wanted)):
+        return list(range(len(model.solids)))
+    return _select([s.name for s in model.solids], wanted,
+                   [getattr(s, "path", s.name) for s in model.solids])
+
+
+def _same_selection(a, b) -> bool:
+    return type(a) is type(b) and a == b
 
 
 def _check_positive(name, x):
@@ -3926,7 +3934,8 @@ def run(args) -> int:
     tol = _check_tolerance(args.tolerance)
     rho = _check_density(args.density)
     t0 = time.perf_counter()
-    model = load_step(args.file, relative_tolerance=tolerances.fit_tolerance_rel(tol))
+    model = load_step(args.file, relative_tolerance=tolerances.fit_tolerance_rel(tol),
+                      solid=args.solid)
     t_import = time.perf_counter() - t0
     bar = _Progress()
     try:
@@ -3947,7 +3956,7 @@ def run(args) -> int:
     ref = None
     if args.compare:
         names = [s.name for s in model.solids]
-        sel = _select(names, args.solid, [s.path for s in model.solids])
+        sel = _model_selection(model, args.solid)
         ref, ref_s = occt_reference(model, names, rho, sel)
     if args.json:
         doc = mp.as_dict()

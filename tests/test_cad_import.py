@@ -862,3 +862,12 @@ def test_bodies_of_one_part_are_told_apart(tmp_path):
     r = mass_properties(m, 1e-3)
     assert [s.name for s in r.solids] == [s.path for s in m.solids]
     assert sorted(s.volume for s in r.solids) == pytest.approx([125.0, 1000.0], rel=1e-3)
+    # one of them asked for by its path: only it is fitted, and it keeps its label
+    second = m.solids[1].path
+    one = load_step(path, solid=second)
+    assert [s.path for s in one.solids] == [second] and one.all_solid_names == [
+        s.name for s in m.solids]
+    assert len(one.faces) == 6 and one.length_scale == m.length_scale
+    r1 = mass_properties(path, 1e-3, solid=second)
+    assert [s.name for s in r1.solids] == [second]
+    assert r1.solids[0].volume == pytest.approx(r.solids[1].volume, rel=1e-3)

@@ -1281,6 +1281,19 @@ def test_cli_direction(commands, capsys):
     assert "--direction" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
+def test_a_solid_asked_for_is_the_only_one_fitted():
+    # (leave out what is not asked for: a helper's sweep found --solid fitting every
+    # solid of a Fusion 360 file, 12 s of its import for one body)
+    path = MODELS / "assembly_two.step"
+    full = mass_properties(path, 1e-3)
+    one = mass_properties(path, 1e-3, solid="post")
+    (s,) = one.solids
+    assert s.name == "post" and one.total.patches < full.total.patches
+    want = [x for x in full.solids if x.name == "post"][0]
+    assert s.volume == want.volume and np.array_equal(s.inertia, want.inertia)
+    assert np.array_equal(s.center_of_mass, want.center_of_mass)
+
+
 def test_cli_unknown_solid(commands, capsys):
     rc = commands(["massprops", str(MODELS / "assembly_two.step"), "--solid", "nope"])
     assert rc == 2
