@@ -123,9 +123,23 @@ def _reference_point(shapes) -> gp_Pnt:
 
 
 def _all_analytic(solid) -> bool:
+    """Planes, quadrics and tori bounded by lines, circles and ellipses: where OCCT's plain
+    Gauss variant is exact (B-spline edges, such as two cylinders' intersection, are not:
+    solidray.cad_import._freeform)."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepAdaptor import BRepAdaptor_Curve
+    from OCP.GeomAbs import GeomAbs_Circle, GeomAbs_Ellipse, GeomAbs_Line
+    from OCP.TopAbs import TopAbs_EDGE
     exp = TopExp_Explorer(solid, TopAbs_FACE)
     while exp.More():
         if BRepAdaptor_Surface(TopoDS.Face_s(exp.Current())).GetType() not in ANALYTIC_TYPES:
+            return False
+        exp.Next()
+    exp = TopExp_Explorer(solid, TopAbs_EDGE)
+    while exp.More():
+        e = TopoDS.Edge_s(exp.Current())
+        if not BRep_Tool.Degenerated_s(e) and BRepAdaptor_Curve(e).GetType() not in (
+                GeomAbs_Circle, GeomAbs_Ellipse, GeomAbs_Line):
             return False
         exp.Next()
     return True

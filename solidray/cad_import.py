@@ -2049,11 +2049,20 @@ def _convert_solid(item, tol):
 # --------------------------------------------------------------------------------------
 
 def _freeform(solid) -> bool:
-    from OCP.GeomAbs import GeomAbs_Cone, GeomAbs_Cylinder, GeomAbs_Plane, GeomAbs_Sphere, \
-        GeomAbs_Torus
+    """Whether OCCT's plain Gauss integration is not exact on ``solid``: a face that is not
+    a plane, quadric or torus, or an edge that is not a line, circle or ellipse (a B-spline
+    intersection curve of two cylinders: on a cylinder with a cross hole the plain variant
+    is 2.9e-5 off the closed form in volume, the adaptive one 1e-12)."""
+    from OCP.GeomAbs import GeomAbs_Circle, GeomAbs_Cone, GeomAbs_Cylinder, \
+        GeomAbs_Ellipse, GeomAbs_Line, GeomAbs_Plane, GeomAbs_Sphere, GeomAbs_Torus
     analytic = {GeomAbs_Plane, GeomAbs_Cylinder, GeomAbs_Cone, GeomAbs_Sphere, GeomAbs_Torus}
+    conics = {GeomAbs_Line, GeomAbs_Circle, GeomAbs_Ellipse}
     for f in _explore(solid, TopAbs_FACE):
         if BRepAdaptor_Surface(TopoDS.Face_s(f)).GetType() not in analytic:
+            return True
+    for e in _explore(solid, TopAbs_EDGE):
+        e = TopoDS.Edge_s(e)
+        if not BRep_Tool.Degenerated_s(e) and BRepAdaptor_Curve(e).GetType() not in conics:
             return True
     return False
 
@@ -2064,7 +2073,8 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
 
     ``BRepGProp.VolumeProperties_s`` on the solid moved to its box centre (so a part far
     from the origin loses no digits), the adaptive ``Eps`` variant where a face is
-    freeform, the plain Gauss one where all faces are planes, quadrics or tori (exact for
+    freeform or an edge is not a conic (:func:`_freeform`), the plain Gauss one where all
+    faces are planes, quadrics or tori bounded by lines, circles and ellipses (exact for
     them), as ``models/make_models.py`` computes ``reference.json``.
 
     OCCT's integrators are not always right on freeform faces: on models/ the adaptive
@@ -2078,8 +2088,7 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
     Returns
     -------
     dict: volume, center_of_mass (3,), inertia (3, 3), method, seconds (of the integrator
-    whose values these are), spread (dict of the three relative differences; zeros where
-    every face is analytic).
+    whose values these are), spread (dict of the three relative differences).
     """
     from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
     from OCP.BRepGProp import BRepGProp
@@ -2103,23 +2112,27 @@ def occt_mass_properties(model: "Model", index: int, eps: float = 1e-12) -> dict
     t1 = time.perf_counter()
     plain = GProp_GProps()
     BRepGProp.VolumeProperties_s(moved, plain, True)
-    V, com, inertia = values(plain)
-    seconds = t_setup + time.perf_counter() - t1
-    spread = {"volume": 0.0, "center_of_mass": 0.0, "inertia": 0.0}
-    method = "BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss)"
+    t_plain = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    adaptive = GProp_GProps()
+    BRepGProp.VolumeProperties_s(moved, adaptive, eps, True)
+    t_adaptive = time.perf_counter() - t1
+    # The reference: the adaptive variant for a freeform solid, the plain one otherwise;
+    # the spread between the two always
     if _freeform(solid):
-        t1 = time.perf_counter()
-        props = GProp_GProps()
-        BRepGProp.VolumeProperties_s(moved, props, eps, True)
-        seconds = t_setup + time.perf_counter() - t1
+        (V, com, inertia), (Vo, co, Io) = values(adaptive), values(plain)
+        seconds = t_setup + t_adaptive
         method = (f"BRepGProp.VolumeProperties_s(Eps={eps:g}, OnlyClosed=True); spread "
                   "against the plain Gauss variant")
-        Vp, cp, Ip = V, com, inertia
-        V, com, inertia = values(props)
-        lmax = max(float(np.max(np.abs(np.linalg.eigvalsh(inertia)))), np.finfo(float).tiny)
-        spread = {"volume": abs(V - Vp) / abs(V),
-                  "center_of_mass": float(np.linalg.norm(com - cp)) / model.length_scale,
-                  "inertia": float(np.linalg.norm(inertia - Ip)) / lmax}
+    else:
+        (V, com, inertia), (Vo, co, Io) = values(plain), values(adaptive)
+        seconds = t_setup + t_plain
+        method = (f"BRepGProp.VolumeProperties_s(OnlyClosed=True) (Gauss); spread against "
+                  f"the Eps={eps:g} variant")
+    lmax = max(float(np.max(np.abs(np.linalg.eigvalsh(inertia)))), np.finfo(float).tiny)
+    spread = {"volume": abs(V - Vo) / max(abs(V), np.finfo(float).tiny),
+              "center_of_mass": float(np.linalg.norm(com - co)) / model.length_scale,
+              "inertia": float(np.linalg.norm(inertia - Io)) / lmax}
     return {"volume": V, "center_of_mass": com, "inertia": inertia, "method": method,
             "seconds": seconds, "spread": spread}
 

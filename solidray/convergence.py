@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from . import tolerances
 from .massprops import _positive_float, mass_properties, occt_reference, relative_errors
 
 __all__ = ["convergence_rows", "write_outputs", "add_arguments", "run"]
@@ -133,7 +134,8 @@ def write_outputs(rows, out_dir, title="", spread=None) -> list:
     ``spread`` (the reference's ``spread``, :func:`solidray.cad_import.occt_mass_properties`):
     where OCCT's two integrators differ, the markdown says by how much and the plot draws
     it as a dotted line: errors below it do not tell which program is off."""
-    spread = {k: v for k, v in (spread or {}).items() if v > 0.0}
+    spread = {k: v for k, v in (spread or {}).items()
+              if v > tolerances.REFERENCE_SPREAD_SHOWN}
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     p = os.path.join(out_dir, "convergence.csv")

@@ -4021,11 +4021,11 @@ def _table(mp: MassProperties, model, ref, diag, t_import, ref_s) -> str:
                          f"(of diag), inertia {re['inertia']:.2e}, principal {re['principal_moments']:.2e} "
                          f"(of largest moment)")
             sp = r["spread"]
-            if any(sp[k] > 0.0 for k in sp):
+            if any(sp[k] > tolerances.REFERENCE_SPREAD_SHOWN for k in sp):
                 lines.append(f"  OCCT's own spread volume {sp['volume']:.2e}, centre "
                              f"{sp['center_of_mass']:.2e}, inertia {sp['inertia']:.2e} "
-                             f"(its adaptive and plain integrators differ by this much on "
-                             f"freeform faces: the reference is not known better)")
+                             f"(its adaptive and plain integrators differ by this much: "
+                             f"the reference is not known better)")
     lines.append("")
     lines.append("(* = reported for information, not counted: Newton replaces the chip's t)")
     tail = f"time: import {t_import:.2f} s, solidray {mp.seconds:.2f} s"

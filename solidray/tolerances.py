@@ -242,6 +242,14 @@ NUDGE_REL = 1e-7
 #: and a result of +-90 mm^3 on 1.8 in another).
 POLE_OPEN_REL = 1e-6
 
+#: OCCT's two integrators (``cad_import.occt_mass_properties``: plain Gauss and adaptive,
+#: Eps 1e-12 per face) agree to about the adaptive one's Eps where both are right: on the
+#: analytic models of models/ at most 3.8e-14 in volume (torus) and 2.2e-11 in inertia
+#: (torus; 1.9e-11 cone).  A relative spread at most this, 1e-9 (a thousandth of the
+#: tightest accuracy target), says nothing of the reference, and the table and
+#: ``solidray convergence`` leave it out (the JSON keeps every spread).
+REFERENCE_SPREAD_SHOWN = 1e-9
+
 #: Neighbouring patches of a patch set meet to within round-off: a polished root up to
 #: this fraction of the length scale beyond a patch's edge still counts as on the patch
 #: (1e-12: far above float64 evaluation error ~1e-15, far below any real crack).  A model

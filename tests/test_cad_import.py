@@ -685,7 +685,33 @@ def test_occt_reference_reports_its_own_spread():
     I = o["inertia"]
     assert abs(I[0, 0] - I[1, 1]) > 1e-5 * I[0, 0]   # the adaptive value, as returned
     c = occt_mass_properties(load_step(MODELS / "cylinder.step"), 0)
-    assert c["spread"] == {"volume": 0.0, "center_of_mass": 0.0, "inertia": 0.0}
+    assert set(c["spread"]) == {"volume", "center_of_mass", "inertia"}
+    assert all(v <= tolerances.REFERENCE_SPREAD_SHOWN for v in c["spread"].values())
+    assert "Gauss" in c["method"]
+
+
+def test_occt_reference_on_analytic_faces_with_spline_edges(tmp_path):
+    """Planes and cylinders bounded by B-spline edges (a cylinder with a cross hole, as in
+    a Fusion 360 body of a helper's sweep): OCCT's plain Gauss variant is not exact there
+    (2.9e-5 off in volume), so the reference is the adaptive one, checked against the
+    closed form, and the two variants' spread is reported."""
+    import cadquery as cq
+    from scipy.integrate import quad
+    from solidray.cad_import import occt_mass_properties
+    R, h, r, zc = 10.0, 20.0, 5.0, 10.0
+    body = cq.Workplane("XY").circle(R).extrude(h)
+    hole = cq.Workplane("YZ").workplane(offset=-15).center(0, zc).circle(r).extrude(30)
+    path = tmp_path / "cross_hole.step"
+    cq.exporters.export(body.cut(hole), str(path))
+    # the hole takes, at each height y across it, a chord 2 sqrt(r^2 - y^2) of the
+    # bore times the body's width 2 sqrt(R^2 - y^2)
+    cut, _ = quad(lambda y: 4.0 * math.sqrt(R * R - y * y) * math.sqrt(r * r - y * y),
+                  -r, r, epsabs=0.0, epsrel=1e-13)
+    exact = math.pi * R * R * h - cut
+    o = occt_mass_properties(load_step(path), 0)
+    assert "Eps" in o["method"].split(";")[0]
+    assert abs(o["volume"] - exact) <= 1e-9 * exact
+    assert o["spread"]["volume"] > 1e-6
 
 
 def test_reference_values_are_consistent():
