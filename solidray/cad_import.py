@@ -65,9 +65,10 @@ from OCP.GeomAbs import (GeomAbs_BezierSurface, GeomAbs_BSplineSurface, GeomAbs_
                          GeomAbs_Torus, GeomAbs_BSplineCurve)
 from OCP.GeomConvert import GeomConvert, GeomConvert_BSplineSurfaceToBezierSurface
 from OCP.IFSelect import IFSelect_RetDone
+from OCP.Interface import Interface_Static
 from OCP.Precision import Precision
 from OCP.ShapeAnalysis import ShapeAnalysis
-from OCP.STEPCAFControl import STEPCAFControl_Reader
+from OCP.STEPCAFControl import STEPCAFControl_Controller, STEPCAFControl_Reader
 from OCP.TColGeom import TColGeom_Array2OfBezierSurface
 from OCP.TColStd import TColStd_Array1OfReal, TColStd_SequenceOfAsciiString
 from OCP.TCollection import TCollection_ExtendedString
@@ -157,9 +158,10 @@ class Solid:
     ----------
     index : int
     name : str
-        From the STEP instance (its NEXT_ASSEMBLY_USAGE_OCCURRENCE name, unless that is
-        empty or a bare number) or else product (or the XCAF label of the solid itself,
-        where it has one).
+        The solid's own name where the file gives one (its MANIFOLD_SOLID_BREP's, e.g.
+        'Body1' of several bodies in one part), else from the STEP instance (its
+        NEXT_ASSEMBLY_USAGE_OCCURRENCE name, unless that is empty, a bare number or an
+        OCCT label entry '=>[0:1:1:1]') or else its product.
     path : str
         Assembly path of those names, e.g. ``"TOP/BOTTOM/box1"``; a part holding several
         solids appends ``[k]``; repeated paths (instances without names of their own)
@@ -1662,14 +1664,20 @@ class _SolidItem:
     note: str = ""
 
 
+#: An OCCT document's label entry ('=>[0:1:1:1]'), which FreeCAD's exporter writes as the
+#: name of an assembly's instances: not a name.
+_LABEL_ENTRY = re.compile(r"=>\[[0-9:]*\]")
+
+
 def _leaves(st, label, loc, prefix, out, instance=""):
     """Walk an XCAF assembly: (path names, label, accumulated location) per simple shape.
 
     Each level is named by its instance (the STEP NEXT_ASSEMBLY_USAGE_OCCURRENCE's name,
     e.g. 'far' for the second use of a product 'near', 'Bolt<2>') where that is a name
-    and not a bare number, else by its product."""
+    and not a bare number or an OCCT label entry ('=>[0:1:1:1]', as FreeCAD writes), else
+    by its product."""
     name = _label_name(label) or "unnamed"
-    if instance and not instance.isdigit():
+    if instance and not instance.isdigit() and not _LABEL_ENTRY.fullmatch(instance):
         name = instance
     if st.IsAssembly_s(label):
         comps = TDF_LabelSequence()
@@ -1816,15 +1824,29 @@ def read_step(path: str, messages=None):
     doc = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
     # the document works in mm: OCCT scales the file's unit to it on transfer
     XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 1.0, UnitsMethods_LengthUnit_Millimeter)
-    reader = STEPCAFControl_Reader()
-    reader.SetNameMode(True)
-    reader.SetColorMode(False)
-    reader.SetLayerMode(False)
-    status = reader.ReadFile(path)
-    if status != IFSelect_RetDone:
-        raise CadImportError(f"{path}: OCCT cannot parse the STEP file ({status.name})")
-    units = _file_unit(reader.Reader())
-    if not reader.Transfer(doc):
+    # The names of the solids themselves (a MANIFOLD_SOLID_BREP's 'Body1', where several
+    # bodies share one product, as Fusion 360, Inventor and Shapr3D write them): OCCT's
+    # reader keeps them only when told to, by a process-wide setting that a reader takes
+    # when it is made; restored after
+    STEPCAFControl_Controller.Init_s()
+    key = "read.stepcaf.subshapes.name"
+    keep = Interface_Static.IVal_s(key) if Interface_Static.IsPresent_s(key) else None
+    try:
+        if keep is not None:
+            Interface_Static.SetIVal_s(key, 1)
+        reader = STEPCAFControl_Reader()
+        reader.SetNameMode(True)
+        reader.SetColorMode(False)
+        reader.SetLayerMode(False)
+        status = reader.ReadFile(path)
+        if status != IFSelect_RetDone:
+            raise CadImportError(f"{path}: OCCT cannot parse the STEP file ({status.name})")
+        units = _file_unit(reader.Reader())
+        done = reader.Transfer(doc)
+    finally:
+        if keep is not None:
+            Interface_Static.SetIVal_s(key, keep)
+    if not done:
         raise CadImportError(f"{path}: OCCT could not transfer any shape from the file")
     st = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
     roots = TDF_LabelSequence()

@@ -796,6 +796,20 @@ def test_label_without_a_name_is_unnamed():
     assert _label_name(TDF_TagSource.NewChild_s(doc.Main())) == ""
 
 
+def test_instances_named_by_label_entries_take_their_products_names(tmp_path):
+    # (FreeCAD's exporter, OCCT 7.1, names an assembly's instances by its document's label
+    # entries, NEXT_ASSEMBLY_USAGE_OCCURRENCE('1','=>[0:1:1:1]', ..): the solids were
+    # called '=>[0:1:1:1]' where the products are 'Head' and 'Pin')
+    text = (MODELS / "assembly_two.step").read_text()
+    for k, name in ((1, "base"), (2, "post")):
+        text = text.replace(f"NEXT_ASSEMBLY_USAGE_OCCURRENCE('{k}','{name}'",
+                            f"NEXT_ASSEMBLY_USAGE_OCCURRENCE('{k}','=>[0:1:1:{k}]'")
+    assert "=>[0:1:1:2]" in text
+    path = tmp_path / "entries.step"
+    path.write_text(text)
+    assert [s.name for s in load_step(path).solids] == ["base", "post"]
+
+
 def test_a_degenerate_edge_that_is_a_curve_opens_the_shell():
     """A file can mark a real edge degenerate (a FreeCAD export of a drawing pin: its blind
     hole's 0.52 mm top circle, no face closing the hole; OCCT's topology and BRepCheck
@@ -888,6 +902,14 @@ def test_bodies_of_one_part_are_told_apart(tmp_path):
     r = mass_properties(m, 1e-3)
     assert [s.name for s in r.solids] == [s.path for s in m.solids]
     assert sorted(s.volume for s in r.solids) == pytest.approx([125.0, 1000.0], rel=1e-3)
+    # the bodies' own names, where the file gives them (MANIFOLD_SOLID_BREP('Body1', ..),
+    # as Fusion 360 and Inventor 2020 write several bodies of one part)
+    named = tmp_path / "named_bodies.step"
+    text = path.read_text()
+    for body in ("Cube", "Small"):
+        text = text.replace("MANIFOLD_SOLID_BREP(''", f"MANIFOLD_SOLID_BREP('{body}'", 1)
+    named.write_text(text)
+    assert sorted(s.name for s in load_step(named).solids) == ["Cube", "Small"]
     # one of them asked for by its path: only it is fitted, and it keeps its label
     second = m.solids[1].path
     one = load_step(path, solid=second)
