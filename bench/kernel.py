@@ -261,7 +261,8 @@ def kernel_rays(cp, origins, dirs, world, bits, guard, depth, stage_length, stag
     res_f = np.empty((1024, 5))
     for r in range(origins.shape[0]):
         n, nd, sb = intersect_pair(cp, origins[r], dirs[r], world, bits, guard, depth,
-                                   stage_length, stages, 0.0, False, ws, res_i, res_f)
+                                   stage_length, stages, 0.0, False, ws, res_i, res_f,
+                                   2 ** 40)
         out[r, 0] = n
         out[r, 1] = nd
         out[r, 2] = sb
@@ -301,7 +302,7 @@ def kernel_job(P, o, d, cfg, lanes=True):
         def run():
             _, _, c, _ = search_pairs(cps, pp, pr, o, d, world, cfg.bits, cfg.guard_bits,
                                       cfg.max_depth, cfg.stage_length, cfg.stages, 0.0,
-                                      cfg.max_results, *lane_workspace(cfg))
+                                      cfg.max_results, cfg.max_nodes, *lane_workspace(cfg))
             out[:, 0] = c[:, 2]
             out[:, 1] = c[:, 0]
             out[:, 2] = c[:, 1]

@@ -71,9 +71,12 @@ class Hits:
         result subpatches.
     reduced : (R,) int
         Per ray, how many times a pair's results overflowed ``KernelConfig.max_results``
+        (or its boxes ``KernelConfig.max_nodes``)
         and the pair was searched again 4 levels shallower (its results then have a
         smaller ``depth``).  This happens only where a ray meets a whole curve of the
-        surface: lying in a planar face, or through a pole where 2**D subpatches touch.
+        surface (lying in a planar face, or through a pole where 2**D subpatches touch), or
+        passes within the padding of a great many subpatches (beside a pole, or along a
+        patch collapsed onto a line).
     pairs : int
         Ray/patch pairs that reached the chip after culling.
     """
@@ -680,10 +683,11 @@ def _cull(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen
 
 @njit(**JIT)
 def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, bits, guard,
-                   max_depth, stage_length, stages, accuracy, nearest, max_results):
+                   max_depth, stage_length, stages, accuracy, nearest, max_results, max_nodes):
     """The chip's own search (:func:`_chip.intersect_pair`) for the pairs ``todo``.
 
-    A pair with more than ``max_results`` results is searched again 4 levels shallower,
+    A pair with more than ``max_results`` results, or that tests more than ``max_nodes``
+    boxes, is searched again 4 levels shallower,
     each time (counted in column 3 of ``counts``); nearest mode needs room for one.
     Returns rows as :func:`solidray.kernel._lanes.search_pairs` (pair, iu, iv, depth) and
     (t_in, t_out, normal), and per-pair counts (nodes, subdivisions, results, reductions).
@@ -704,7 +708,8 @@ def _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs, world_frame, 
         while True:
             nres, nodes, subs = intersect_pair(
                 cps[pair_patch[x]], origins[r], dirs[r], world_frame, bits, guard, depth,
-                min(stage_length, depth), stages, accuracy, nearest, ws, res_i, res_f)
+                min(stage_length, depth), stages, accuracy, nearest, ws, res_i, res_f,
+                max_nodes)
             counts[x, 0] += nodes
             counts[x, 1] += subs
             if nres <= r_cap or depth == 1:
@@ -783,7 +788,7 @@ def _merge_sort(idx, tmp, ki, kf, lo, hi):
 def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes, hcen, hx,
                 hn, hr, glo, gper, gnb, gstart, gitems, origins, dirs, r0, r1,
                 world_frame, bits, guard, max_depth, stage_length, stages, accuracy, nearest,
-                max_results, shared, qv, gv, kb, st_q):
+                max_results, max_nodes, shared, qv, gv, kb, st_q):
     """Every result of the rays ``r0 .. r1``, sorted by (ray, t_in, patch, u0, v0, depth).
 
     Culls pairs (:func:`_cull`), runs the chip on them (eight lanes at a time in all mode,
@@ -802,18 +807,20 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
     if nearest:
         ri, rf, counts = _search_scalar(cps, pair_ray, pair_patch, np.arange(n_pairs), origins,
                                         dirs, world_frame, bits, guard, max_depth,
-                                        stage_length, stages, accuracy, nearest, max_results)
+                                        stage_length, stages, accuracy, nearest, max_results,
+                                        max_nodes)
     else:
         ri, rf, c3, overflow = search_pairs(cps, pair_patch, pair_ray, origins, dirs,
                                             world_frame, bits, guard, max_depth, stage_length,
-                                            stages, accuracy, max_results, qv, gv, kb, st_q,
+                                            stages, accuracy, max_results, max_nodes, qv, gv,
+                                            kb, st_q,
                                             shared)
         counts[:, :3] = c3
         todo = np.nonzero(overflow)[0]
         if todo.shape[0] > 0:
             si, sf, sc = _search_scalar(cps, pair_ray, pair_patch, todo, origins, dirs,
                                         world_frame, bits, guard, max_depth, stage_length,
-                                        stages, accuracy, nearest, max_results)
+                                        stages, accuracy, nearest, max_results, max_nodes)
             for x in todo:
                 counts[x] = sc[x]
             ri = np.concatenate((ri, si))
@@ -932,7 +939,7 @@ def all_hits(patches, origins, directions, config: KernelConfig | None = None, *
         return _cast_chunk(cp, *arrays,
                            o, d, b[0], b[1], cfg.frame == "world", cfg.bits, cfg.guard_bits,
                            cfg.max_depth, cfg.stage_length, cfg.stages, acc, cfg.nearest,
-                           cfg.max_results, shared, *lane_workspace(cfg))
+                           cfg.max_results, cfg.max_nodes, shared, *lane_workspace(cfg))
 
     nt = min(_n_threads(threads), max(1, len(bounds)))
     if nt == 1:

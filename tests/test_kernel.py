@@ -505,7 +505,8 @@ def _one_at_a_time(P, o, d, cfg):
             res_f = np.empty((cfg.max_results, 5))
             n, nodes, subs = intersect_pair(cp[p], o[r], d[r], cfg.frame == "world", cfg.bits,
                                             cfg.guard_bits, depth, min(cfg.stage_length, depth),
-                                            cfg.stages, acc, False, ws, res_i, res_f)
+                                            cfg.stages, acc, False, ws, res_i, res_f,
+                                            cfg.max_nodes)
             counts[r, :2] += (nodes, subs)
             if n <= cfg.max_results:
                 break
@@ -603,7 +604,7 @@ def test_shared_direction_is_detected_bit_for_bit_and_caches_per_patch():
     cfg = KernelConfig(max_depth=12)
     out = [search_pairs(P, pair_patch, pair_ray, o, dd, False, cfg.bits, cfg.guard_bits,
                         cfg.max_depth, cfg.stage_length, cfg.stages, 0.0, cfg.max_results,
-                        *lane_workspace(cfg), sh) for sh in (False, True)]
+                        cfg.max_nodes, *lane_workspace(cfg), sh) for sh in (False, True)]
     assert out[0][0].shape[0] > 100
     for a, b in zip(*out):
         np.testing.assert_array_equal(a, b)
@@ -646,6 +647,65 @@ def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(h.nodes, counts[:, 0])
     np.testing.assert_array_equal(h.reduced, counts[:, 3])
+
+
+def _octant():
+    """The usual bicubic octant of a unit sphere, pole at (0, 0, 1): row u = 0 collapsed."""
+    k = 0.5523
+    prof = [(0.0, 1.0), (k, 1.0), (1.0, k), (1.0, 0.0)]      # (r, z), pole to equator
+    lon = [(1.0, 0.0), (1.0, k), (k, 1.0), (0.0, 1.0)]
+    return np.array([[[r * lx, r * ly, z] for (lx, ly) in lon] for (r, z) in prof])
+
+
+@pytest.mark.parametrize("mode", ["all", "nearest"])
+def test_a_search_past_its_box_budget_goes_shallower(mode):
+    # (a helper's fuzzing, session 20) a ray beside a sphere's pole passes within the
+    # padding of every subpatch along the collapsed row: L = 30, D = 27 tested 1.8e8
+    # boxes (15 s) for one ray; a ray parallel to a patch collapsed onto a line, 2**-14 of
+    # its size off it, in the world frame, ~6e9 (hours).  Past max_nodes the pair is
+    # searched 4 levels shallower, counted in `reduced`, and still finds its intersection
+    P = _octant()
+    delta = 16 * 2.0 ** -30
+    o = np.array([[0.6 * delta, 0.8 * delta, 2.0]])
+    d = np.array([[0.0, 0.0, -1.0]])
+    roots = ray_patch_roots(P, o[0], d[0])
+    assert len(roots) == 1
+    u, v, t = roots[0]
+    cfg = KernelConfig(bits=30, max_depth=27, mode=mode, max_nodes=2 ** 16)
+    h = all_hits(P, o, d, cfg)
+    assert h.reduced[0] >= 1 and len(h) >= 1
+    # each try stops within a subdivision (4 boxes) of the budget
+    assert h.nodes[0] <= (h.reduced[0] + 1) * (2 ** 16 + 4)
+    inside = (h.t_in <= t) & (t <= h.t_out)
+    if mode == "all":
+        inside &= (h.u0 <= u) & (u <= h.u1) & (h.v0 <= v) & (v <= h.v1)
+    # (nearest mode: one of the subpatches at the pole, each of which holds the point, at
+    # another v)
+    assert inside.any()
+    # under the default budget the same search runs to the full depth
+    full = all_hits(P, o, d, KernelConfig(bits=30, max_depth=27, mode=mode))
+    assert full.nodes[0] > 2 ** 16
+
+
+def test_lane_search_hands_pairs_past_the_box_budget_to_the_chips_search():
+    # A ray parallel to a patch collapsed onto a line, beside it, in the world frame: the
+    # lanes abandon the pair at max_nodes and the scalar search, shallower each time, gives
+    # the same rows and counters as the chip's one-at-a-time search
+    i = np.arange(4.0)
+    P = ((i[:, None] + i[None, :])[:, :, None] * np.ones(3))[None]
+    h_off = 2.0 ** -14
+    o = [[-1.0, -1.0 + h_off, -1.0 - h_off], [0.0, 9.0, 0.0]]   # (the second: far off)
+    d = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]]
+    cfg = KernelConfig(frame="world", max_nodes=2 ** 12)
+    h = all_hits(P, o, d, cfg)
+    ref, counts, _ = _one_at_a_time(P, o, d, cfg)
+    assert h.reduced[0] > 0 and h.reduced[1] == 0
+    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(h.nodes, counts[:, 0])
+    np.testing.assert_array_equal(h.reduced, counts[:, 3])
+    with pytest.raises(ValueError, match="max_nodes"):
+        KernelConfig(max_nodes=100)
 
 
 # ---------------------------------------------------------------------------------------

@@ -520,7 +520,7 @@ def workspace(max_depth):
 
 @njit(**JIT)
 def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid, nearest,
-           frame, ws, res_i, res_f):
+           frame, ws, res_i, res_f, max_nodes):
     """Depth-first subdivision search of one ray against one prescaled patch.
 
     Parameters
@@ -544,11 +544,14 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
     res_i : (K, 3) int64, res_f : (K, 5) float
         Output rows (iu, iv, depth) and (t_in, t_out, nx, ny, nz); t in world units from the
         original origin.  K >= 1.
+    max_nodes : int
+        The search stops once it has tested more boxes than this.
 
     Returns
     -------
     n_results : int
-        Results found.  In all mode, K + 1 means the search stopped for lack of room.
+        Results found.  K + 1 means the search stopped, for lack of room (all mode) or
+        past ``max_nodes``.
     nodes : int
         Boxes tested (the root included).
     subdivisions : int
@@ -599,6 +602,9 @@ def search(q, o, d, unit, pre, max_depth, guard, stage_length, stages, acc_grid,
     stack_b[0, 2, 1] = t_out - t_entry
     sp = 1
     while sp > 0:
+        if nodes > max_nodes:
+            # Past the budget: the host searches it again shallower
+            return cap + 1, nodes, subdivisions
         sp -= 1
         depth = stack_m[sp, 0]
         iu = stack_m[sp, 1]
@@ -915,7 +921,7 @@ def chip_ray(cps, k, origins, dirs, r, world_frame, bits, guard, accuracy, q, p,
 
 @njit(**JIT)
 def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, stage_length,
-                   stages, accuracy, nearest, ws, res_i, res_f):
+                   stages, accuracy, nearest, ws, res_i, res_f, max_nodes):
     """Host side of one ray/patch pair: choose the frame, prescale, run the search.
 
     Parameters
@@ -929,6 +935,8 @@ def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, s
         World-unit accuracy requirement, 0 for none.
     ws : tuple
         :func:`workspace`.
+    max_nodes : int
+        As :func:`search`.
 
     Returns
     -------
@@ -942,4 +950,4 @@ def intersect_pair(cp, origin, direction, world_frame, bits, guard, max_depth, s
                                    direction.reshape((1, 3)), 0, world_frame, bits, guard,
                                    accuracy, q, ws[6], fs[8], fs[10], fs[11], frame)
     return search(q, fs[10], fs[11], unit, pre, max_depth, guard, stage_length, stages,
-                  acc_grid, nearest, frame, ws, res_i, res_f)
+                  acc_grid, nearest, frame, ws, res_i, res_f, max_nodes)

@@ -10,7 +10,8 @@ empty.  The arithmetic is the chip's, lane for lane; only the order in which sub
 visited differs, so a pair gives the same set of results, and the same node and
 subdivision counts, as :func:`_chip.intersect_pair` in all mode.
 
-A pair whose results would exceed ``max_results`` is abandoned here and flagged, so that
+A pair whose results would exceed ``max_results``, or that tests more than ``max_nodes``
+boxes, is abandoned here and flagged, so that
 the host searches it again with :func:`_chip.intersect_pair`, which knows how to cut its
 depth; nothing of it is reported from here.
 """
@@ -178,7 +179,8 @@ def _take_pair(lane, next_pair, hit, plp, pq, pair_slot, counts, qv, ls, lp):
 
 
 @njit(**CALL)
-def _steps(world_frame, guard, max_depth, max_results, stages, depth_pad, store, widen, step,
+def _steps(world_frame, guard, max_depth, max_results, max_nodes, stages, depth_pad, store,
+           widen, step,
            pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
            counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot, next_pair,
            active, n_res):
@@ -226,7 +228,9 @@ def _steps(world_frame, guard, max_depth, max_results, stages, depth_pad, store,
             iu = ls[LS_IU, lane]
             iv = ls[LS_IV, lane]
             nk = code[CODE_DESCEND, lane]
-            if code[CODE_RESULTS, lane] > 0:
+            if 1 + 4 * ls[LS_SUBS, lane] > max_nodes:
+                overflow[x] = True   # past the box budget: the host searches it shallower
+            if code[CODE_RESULTS, lane] > 0 and not overflow[x]:
                 for k in range(4):
                     if code[k, lane] != 2:
                         continue
@@ -251,9 +255,10 @@ def _steps(world_frame, guard, max_depth, max_results, stages, depth_pad, store,
                     res_f[n_res, 3] = nrm[1]
                     res_f[n_res, 4] = nrm[2]
                     n_res += 1
-                if overflow[x]:
-                    nk = 0
-                    st_n[lane] = 0
+            if overflow[x]:
+                # abandoned: its stack dropped, the lane takes the next pair
+                nk = 0
+                st_n[lane] = 0
             if nk == 0:
                 continue  # pops, or takes a new pair, once the others have moved on
             # Go on with the first quadrant (take_quadrants loads it); push the others
@@ -333,7 +338,8 @@ def lane_workspace(config):
 
 @njit(**JIT)
 def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, guard, max_depth,
-                 stage_length, stages, accuracy, max_results, qv, gv, kb, st_q, shared=False):
+                 stage_length, stages, accuracy, max_results, max_nodes, qv, gv, kb, st_q,
+                 shared=False):
     """All-intersections search of every ray/patch pair, eight lanes at a time.
 
     Parameters
@@ -350,6 +356,8 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
         World-unit accuracy requirement, 0 for none.
     max_results : int
         A pair with more results is abandoned and flagged.
+    max_nodes : int
+        So is a pair that tests more boxes (``KernelConfig.max_nodes``).
     qv, gv, kb, st_q : int32 or int64 arrays
         The lanes' control points, split grids, extents and stacks
         (:func:`lane_workspace`): int32 on the 31-bit datapath, int64 on the 48-bit one.
@@ -366,7 +374,8 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     counts : (n, 3) int
         Per pair: nodes, subdivisions, results.
     overflow : (n,) bool
-        Pairs abandoned for exceeding ``max_results`` (their rows are not in ``res_*``).
+        Pairs abandoned for exceeding ``max_results`` or ``max_nodes`` (their rows are not
+        in ``res_*``).
     """
     if qv.itemsize == 4 and bits + guard > NARROW_DATAPATH_BITS:
         raise ValueError("int32 lanes need the 31-bit datapath (lane_workspace(config))")
@@ -449,8 +458,8 @@ def search_pairs(cps, pair_patch, pair_ray, origins, dirs, world_frame, bits, gu
     active = -1     # _steps first loads a pair into every lane
     while True:
         next_pair, active, n_res = _steps(
-            world_frame, guard, max_depth, max_results, stages, depth_pad, store, widen, step,
-            pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
+            world_frame, guard, max_depth, max_results, max_nodes, stages, depth_pad, store,
+            widen, step, pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
             counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot, next_pair,
             active, n_res)
         if active == 0:

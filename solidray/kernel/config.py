@@ -62,6 +62,16 @@ class KernelConfig:
         surface (lying in a planar face, through a sphere pole) meets about 2**D result
         subpatches; past this many, the host searches the pair again 4 levels shallower,
         which still finds every intersection, at coarser resolution, and counts it.
+    max_nodes : int
+        Most boxes one ray/patch pair may test (2**10 to 2**40; default 2**26) before the
+        host searches it again 4 levels shallower, as for ``max_results`` (counted in
+        ``Hits.reduced``).  A ray that passes within the padding of many subpatches without
+        meeting them makes the depth-first search test ~4**d boxes: a ray parallel to a
+        patch collapsed onto a line, 2**-10 of its size off it, in the world frame, tested
+        22 million (2.5 s), each halving of the distance four times as many (hours at
+        2**-14); a ray 16 L-bit steps beside a sphere's pole at L = 30, D = 27, 1.8e8
+        (15 s).  The legitimate searches of the tests and benchmarks test at most ~2.5e6
+        (the pole at L = 24, D = 21), under the default.
     stages : int
         N, the chip's subdivision stages.  With N > 1 the control points of subpatches at
         depths ``k (Ds - 1)``, k = 1 .. N-1, are stored back to L bits (losing the guard
@@ -77,6 +87,7 @@ class KernelConfig:
     frame: str = "ray"
     max_results: int = 4096
     stages: int = 1
+    max_nodes: int = 2 ** 26
     guard_bits: int = field(init=False)
     datapath: int = field(init=False)
     stage_length: int = field(init=False)
@@ -84,7 +95,7 @@ class KernelConfig:
     def __post_init__(self):
         # (numpy integers are integers: taken as Python ints, so the config's bits and
         # its hash do not depend on where a number came from)
-        for name in ("bits", "max_depth", "max_results", "stages"):
+        for name in ("bits", "max_depth", "max_results", "stages", "max_nodes"):
             v = getattr(self, name)
             if hasattr(v, "dtype") and getattr(v.dtype, "kind", "") in "iu" and v.ndim == 0:
                 object.__setattr__(self, name, int(v))
@@ -107,6 +118,8 @@ class KernelConfig:
         # stop there; with fewer a pair with more results was searched again forever)
         if not isinstance(self.max_results, int) or isinstance(self.max_results, bool) or not 4 <= self.max_results <= 2 ** 20:
             raise ValueError(f"max_results must be an integer from 4 to 2**20, got {self.max_results!r}")
+        if not isinstance(self.max_nodes, int) or isinstance(self.max_nodes, bool) or not 2 ** 10 <= self.max_nodes <= 2 ** 40:
+            raise ValueError(f"max_nodes must be an integer from 2**10 to 2**40, got {self.max_nodes!r}")
         if not isinstance(self.stages, int) or isinstance(self.stages, bool) or not 1 <= self.stages <= depth:
             raise ValueError(f"stages must be an integer from 1 to max_depth={depth}, got {self.stages!r}")
         object.__setattr__(self, "datapath", datapath_bits(self.bits, depth))
