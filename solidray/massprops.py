@@ -3309,7 +3309,8 @@ def _solid_result(name, m, errors, frame, density, refine, **counts) -> SolidPro
 def _face_fit_bounds(patches: PatchSet, face_errors, frame: RayFrame):
     """(k, 10) float: moment bounds from per-face distances: per face, area x distance x
     |y|^j, for each of the k columns of ``face_errors`` ((F, k) float, indexed by
-    ``patches.face``; a patch of no face (-1) counts 0): the fit error and the edge gap.
+    ``patches.face``; a patch of no face (-1), or of a face past its rows, counts 0): the
+    fit error and the edge gap.
 
     Area is the patches' (which cover the face's whole (u, v) box, so it bounds the
     trimmed face's); |a|, |b|, |t| are the largest over the face's control points.
@@ -3326,7 +3327,8 @@ def _face_fit_bounds(patches: PatchSet, face_errors, frame: RayFrame):
     area = (np.linalg.norm(np.cross(Su, Sv), axis=-1) * np.outer(w, w)).reshape(P, 16).sum(axis=1)
     face = np.asarray(patches.face, np.int64)
     err = np.zeros((P, k))
-    on = face >= 0
+    # (a PatchSet given directly has face ids but no measured errors: exact, 0)
+    on = (face >= 0) & (face < face_errors.shape[0])
     err[on] = face_errors[face[on]]
     loc = np.abs((cp.reshape(P, 16, 3) - frame.center) @ frame.axes.T)
     # (P, 3): max |a|, |b|, |t| about c (over a (P, 3, 16) copy: numpy reduces a middle
@@ -3709,6 +3711,89 @@ def _planar_faces(source):
     return np.array([f.surface_type == "plane" for f in faces], bool)
 
 
+def _smooth_edges(cp):
+    """Pairs of patches that share a boundary curve (the same four control points, in
+    either order, bit for bit) along which their normals agree: (k, 2) int.
+
+    The normals are compared at 1/4, 1/2 and 3/4 of the curve; they agree where every
+    angle is under ``tolerances.RAW_FACE_SMOOTH_ANGLE``.  A curve collapsed to a point (a
+    pole) joins nothing."""
+    P = cp.shape[0]
+    # The four boundary curves of each patch: u = 0, u = 1, v = 0, v = 1
+    curves = np.stack([cp[:, 0], cp[:, 3], cp[:, :, 0], cp[:, :, 3]], axis=1).reshape(
+        P * 4, 4, 3)
+    flat = curves.reshape(P * 4, 12)
+    rev = curves[:, ::-1].reshape(P * 4, 12)
+    # Each curve as the lexicographically smaller of itself and its reverse
+    use_rev = np.zeros(P * 4, bool)
+    tied = np.ones(P * 4, bool)
+    for c in range(12):
+        use_rev |= tied & (rev[:, c] < flat[:, c])
+        tied &= rev[:, c] == flat[:, c]
+    canon = np.where(use_rev[:, None], rev, flat)
+    point = (curves == curves[:, :1]).all(axis=(1, 2))
+    _, inv, cnt = np.unique(canon, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    # Unit normals at three points along each curve, in the canonical order
+    s = np.array([0.25, 0.5, 0.75])
+    ends = np.array([0.0, 1.0])
+    _, su, sv = grid_derivatives(cp, ends, s)                    # (P, 2, 3, 3): u edges
+    _, tu, tv = grid_derivatives(cp, s, ends)                    # (P, 3, 2, 3): v edges
+    n = np.concatenate([np.cross(su, sv), np.cross(tu, tv).transpose(0, 2, 1, 3)],
+                       axis=1).reshape(P * 4, 3, 3)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), np.finfo(float).tiny)
+    n[use_rev] = n[use_rev][:, ::-1]
+    order = np.argsort(inv, kind="stable")
+    key = inv[order]
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    pairs = first[cnt[key[first]] == 2]
+    e1, e2 = order[pairs], order[pairs + 1]
+    keep = ~point[e1]
+    e1, e2 = e1[keep], e2[keep]
+    cos = np.clip((n[e1] * n[e2]).sum(axis=-1), -1.0, 1.0)
+    smooth = (np.arccos(cos) < tolerances.RAW_FACE_SMOOTH_ANGLE).all(axis=1)
+    return np.column_stack([e1[smooth] // 4, e2[smooth] // 4])
+
+
+def _own_faces(ps: PatchSet) -> PatchSet:
+    """``ps`` with its untrimmed patches (face -1) gathered into faces: the patches joined
+    by smooth shared boundaries (:func:`_smooth_edges`), each such set numbered as a face,
+    after the real ones.
+
+    The quadrature tells structure by the faces a cell's rays cross (its signatures and
+    face sequences, the footprints of faces none of its rays crosses): with every patch of
+    a raw patch set under one face -1 it saw none across a cube's edges, and the raw unit
+    cube came out 8.4e-6 off at tolerance 1e-6, on an estimate of 1.9e-7 (a helper's
+    fuzzing, session 20); each patch a face of its own made every patch boundary of a
+    smooth surface structure (the raw 8448-patch NURBS sphere: 1M rays at 1e-4, not
+    converged, where one face needs 65k)."""
+    face = np.asarray(ps.face, np.int64)
+    own = np.flatnonzero(face < 0)
+    if own.size == 0:
+        return ps
+    # Union-find over the smooth edges among those patches
+    root = np.arange(own.size)
+    local = np.full(face.size, -1, np.int64)
+    local[own] = np.arange(own.size)
+
+    def find(a):
+        while root[a] != a:
+            root[a] = root[root[a]]
+            a = root[a]
+        return a
+
+    cp = np.asarray(ps.control_points, float)
+    for p, q in _smooth_edges(cp[own]):
+        a, b = find(p), find(q)
+        if a != b:
+            root[max(a, b)] = min(a, b)
+    comp = np.array([find(a) for a in range(own.size)], np.int64)
+    _, ids = np.unique(comp, return_inverse=True)
+    key = face.copy()
+    key[own] = (face.max() + 1) + ids.reshape(-1)
+    return PatchSet(ps.control_points, ps.solid, key, ps.sign, ps.param_map)
+
+
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                       volume_only=False, max_rays=None, progress=None, direction=None):
     """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
@@ -3720,7 +3805,8 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     if direction is None:
         direction = choose_direction(ps.control_points, ps.face)
     frame = ray_frame(ps.control_points, direction)
-    one = _Solid1(src, ps, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
+    keyed = _own_faces(ps)
+    one = _Solid1(src, keyed, frame, build_bvh(ps.control_points, direction=frame.axes[2]))
     cast = _make_caster(one, cfg, refine, threads, rcfg)
     # The fit's error and the CAD model's own gaps at its edges: area x distance per face
     fit, gaps = _face_fit_bounds(ps, fit_of, frame)
@@ -3728,7 +3814,7 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
     q = integrate_rays(cast, frame, tolerance, volume_only=volume_only, max_rays=max_rays,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
                        probes=edge_probes(src, ps, frame, tolerance),
-                       footprints=footprints(src, ps, frame), face_planar=_planar_faces(src),
+                       footprints=footprints(src, keyed, frame), face_planar=_planar_faces(src),
                        threads=_n_threads(threads))
     return frame, cast, fixed, q
 

@@ -250,6 +250,15 @@ POLE_OPEN_REL = 1e-6
 #: ``solidray convergence`` leave it out (the JSON keeps every spread).
 REFERENCE_SPREAD_SHOWN = 1e-9
 
+#: Raw patches (no faces given) whose normals along a shared boundary curve agree within
+#: this angle (radians) form one face for the quadrature (``massprops._own_faces``): it
+#: tells structure by the faces a cell's rays cross.  Measured: smooth surfaces' shared
+#: boundaries agree to 3.3e-8 (arccos's own resolution; the spheres, the torus and the
+#: NURBS sphere of models/ as raw arrays, tests/solids.torus), a cube's edges are 1.57, the
+#: bulged cube's 0.77.  A crease under 1e-4 is taken as smooth: the cells' rule
+#: differences see it as curvature.
+RAW_FACE_SMOOTH_ANGLE = 1e-4
+
 #: Neighbouring patches of a patch set meet to within round-off: a polished root up to
 #: this fraction of the length scale beyond a patch's edge still counts as on the patch
 #: (1e-12: far above float64 evaluation error ~1e-15, far below any real crack).  A model

@@ -730,6 +730,64 @@ def test_fit_tolerance_follows_the_mass_tolerance():
     assert "--max-rays" in w
 
 
+def _tetrahedron(A, B, C, D):
+    """(4, 4, 4, 3): each triangle a patch with its edge u = 0 collapsed onto a vertex,
+    wound outward."""
+    V = [np.asarray(x, float) for x in (A, B, C, D)]
+    cen = sum(V) / 4
+    out = []
+    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+        p, q, r = V[i], V[j], V[k]
+        if np.dot(np.cross(q - p, r - p), p - cen) < 0:
+            q, r = r, q
+        a = np.arange(4)[:, None, None] / 3.0
+        b = np.arange(4)[None, :, None] / 3.0
+        out.append((1 - a) * p + a * ((1 - b) * q + b * r))
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("which", ["cube", "tetrahedron"])
+def test_raw_patches_are_faces_of_their_own(which):
+    # (a helper's fuzzing, session 20) a raw patch set puts every patch under face -1, and
+    # the quadrature, which tells structure by the faces a cell's rays cross, saw none
+    # across the solid's edges: the unit cube 8.4e-6 off at tolerance 1e-6 on an estimate
+    # of 1.9e-7, "converged", at every tolerance from 1e-4 down; the tetrahedron 2.0e-6 on
+    # 1.1e-6
+    from solids import cube
+    if which == "cube":
+        P, V, c = cube(), 1.0, np.full(3, 0.5)
+    else:
+        P = _tetrahedron([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1])
+        V, c = 1.0 / 6.0, np.full(3, 0.25)
+    for tol in (1e-4, 1e-6):
+        r = mass_properties(P, tol).total
+        ee = r.error_estimate
+        assert abs(r.volume - V) <= min(ee["volume"], tol * V)
+        assert np.linalg.norm(r.center_of_mass - c) <= ee["center_of_mass"]
+    # as a PatchSet whose faces are numbered, the same bits
+    from solidray.patchset import PatchSet
+    n = len(P)
+    ps = PatchSet(P, np.zeros(n, np.int64), np.arange(n), np.ones(n, np.int8),
+                  np.tile([0.0, 1.0, 0.0, 1.0], (n, 1)))
+    assert mass_properties(ps, 1e-6).total.volume == r.volume
+
+
+def test_raw_patches_gather_into_faces_along_smooth_edges():
+    # a smooth surface is one face (each patch a face of its own made every patch
+    # boundary of the raw NURBS sphere structure: 1M rays at 1e-4, not converged); a
+    # cube's creases part its six
+    from solids import cube, torus
+    from solidray.massprops import _own_faces
+    from solidray.patchset import PatchSet
+    assert sorted(_own_faces(PatchSet.from_patches(cube())).face) == [0, 1, 2, 3, 4, 5]
+    assert set(_own_faces(PatchSet.from_patches(torus())).face) == {0}
+    # given faces stay, the raw patches numbered after them
+    ps = PatchSet.concatenate([PatchSet(cube(), np.zeros(6, np.int64), np.full(6, 3),
+                                        np.ones(6, np.int8), np.tile([0.0, 1, 0, 1], (6, 1))),
+                               PatchSet.from_patches(cube(lo=(5, 0, 0)))])
+    assert list(_own_faces(ps).face) == [3] * 6 + [4, 5, 6, 7, 8, 9]
+
+
 def test_budget_warning_with_estimates_within_the_tolerance():
     # (a helper's STEP sweep: a Fusion 360 body stopped at the budget with every estimate
     # below the tolerance, its forced splits unfinished, and the warning said its estimate
