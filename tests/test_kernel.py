@@ -633,13 +633,9 @@ def test_datapath_width_keeps_the_truncations_within_half_a_step():
     assert (h.results >= 1).all() and h.results.mean() < 4
 
 
-def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
-    # A ray in a planar patch meets ~2**D subpatches: past max_results the pair is searched
-    # again shallower, exactly as the scalar search does it
-    P = flat_patch([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    o = [[-0.5, 0.3, 0.0], [0.3, 0.3, 1.0]]
-    d = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
-    cfg = KernelConfig(max_depth=12, max_results=64)
+def _assert_first_ray_reduced_as_the_chip_does(P, o, d, cfg):
+    """all_hits searched ray 0's pair again shallower and ray 1's not, with the rows and
+    counters of the chip's one-at-a-time search."""
     h = all_hits(P, o, d, cfg)
     ref, counts, _ = _one_at_a_time(P, o, d, cfg)
     assert h.reduced[0] > 0 and h.reduced[1] == 0
@@ -647,6 +643,16 @@ def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(h.nodes, counts[:, 0])
     np.testing.assert_array_equal(h.reduced, counts[:, 3])
+
+
+def test_lane_search_hands_overflowing_pairs_to_the_chips_search():
+    # A ray in a planar patch meets ~2**D subpatches: past max_results the pair is searched
+    # again shallower, exactly as the scalar search does it
+    P = flat_patch([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    o = [[-0.5, 0.3, 0.0], [0.3, 0.3, 1.0]]
+    d = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]
+    cfg = KernelConfig(max_depth=12, max_results=64)
+    _assert_first_ray_reduced_as_the_chip_does(P, o, d, cfg)
 
 
 def _octant():
@@ -697,13 +703,7 @@ def test_lane_search_hands_pairs_past_the_box_budget_to_the_chips_search():
     o = [[-1.0, -1.0 + h_off, -1.0 - h_off], [0.0, 9.0, 0.0]]   # (the second: far off)
     d = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]]
     cfg = KernelConfig(frame="world", max_nodes=2 ** 12)
-    h = all_hits(P, o, d, cfg)
-    ref, counts, _ = _one_at_a_time(P, o, d, cfg)
-    assert h.reduced[0] > 0 and h.reduced[1] == 0
-    got = np.column_stack([h.ray, h.t_in, h.patch, h.u0, h.v0, h.depth, h.t_out, h.normal])
-    np.testing.assert_array_equal(got, ref)
-    np.testing.assert_array_equal(h.nodes, counts[:, 0])
-    np.testing.assert_array_equal(h.reduced, counts[:, 3])
+    _assert_first_ray_reduced_as_the_chip_does(P, o, d, cfg)
     with pytest.raises(ValueError, match="max_nodes"):
         KernelConfig(max_nodes=100)
 
