@@ -813,8 +813,7 @@ def _cast_chunk(cps, blo, bhi, bchild, bstart, bcount, border, pbox, hdir, haxes
         ri, rf, c3, overflow = search_pairs(cps, pair_patch, pair_ray, origins, dirs,
                                             world_frame, bits, guard, max_depth, stage_length,
                                             stages, accuracy, max_results, max_nodes, qv, gv,
-                                            kb, st_q,
-                                            shared)
+                                            kb, st_q, shared)
         counts[:, :3] = c3
         todo = np.nonzero(overflow)[0]
         if todo.shape[0] > 0:

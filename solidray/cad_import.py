@@ -1662,6 +1662,7 @@ class _SolidItem:
     path: str
     shape: object  # TopoDS_Solid, location applied
     note: str = ""
+    corners: np.ndarray = None   # (2, 3) its box, lo and hi (load_step)
 
 
 #: An OCCT document's label entry ('=>[0:1:1:1]'), which FreeCAD's exporter writes as the
@@ -1757,12 +1758,15 @@ def _solid_is_closed(solid) -> bool:
     return all(BRep_Tool.IsClosed_s(sh) for sh in _explore(solid, TopAbs_SHELL))
 
 
-def open_shell_reason(solid) -> str:
+def open_shell_reason(solid, scale=None) -> str:
     """Why the shell of ``solid`` bounds no volume, or ``''``: free edges (an edge on one
-    face only), or a degenerate edge that is not a point (:func:`false_pole`)."""
+    face only), or a degenerate edge that is not a point (:func:`false_pole`; ``scale``
+    the solid's diagonal, mm, measured here if not given)."""
     if not _solid_is_closed(solid):
         return "free edges"
-    pole = false_pole(solid, length_scale(_bbox_corners([solid])))
+    if scale is None:
+        scale = length_scale(_bbox_corners([solid]))
+    pole = false_pole(solid, scale)
     if pole is not None:
         return (f"an edge the file calls degenerate, a pole, of a {pole[1]} face is a "
                 f"curve reaching {pole[0]:.3g} mm from its vertex")
@@ -1947,7 +1951,10 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         warnings.append(f"file declares several length units {units}; all converted to mm")
     good = []
     for it in items:
-        why = open_shell_reason(it.shape)
+        # (each solid's optimal box once: up to 75 ms on a B-spline body, and the model's
+        # scale, each solid's own and the false-pole test all need it)
+        it.corners = _bbox_corners([it.shape])
+        why = open_shell_reason(it.shape, length_scale(it.corners))
         if why:
             warnings.append(f"{it.path}: skipped a solid whose shell is open ({why})")
         else:
@@ -1956,7 +1963,7 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
         what = "; ".join(warnings) if warnings else "the file holds no shape"
         raise CadImportError(f"{path}: no closed solid in the file ({_one_line(what)})")
 
-    scale = length_scale(_bbox_corners([it.shape for it in good]))
+    scale = length_scale(np.vstack([it.corners for it in good]))
     all_names = [it.name for it in good]
     chosen = [good[i] for i in select_solids(all_names, solid, [it.path for it in good])]
     rel = None if tolerance is not None else float(relative_tolerance)
@@ -1967,7 +1974,7 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
     for it in chosen:
         # Compute this solid's fit tolerance: relative to its own size
-        own_scale = length_scale(_bbox_corners([it.shape]))
+        own_scale = length_scale(it.corners)
         tol = float(tolerance) if tolerance is not None else rel * own_scale
         try:
             conv = _convert_solid(it, tol)

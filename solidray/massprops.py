@@ -3429,14 +3429,10 @@ def _model_selection(model, wanted) -> list:
     """Indices into ``model.solids`` of the solids ``wanted`` names: all of them where the
     model was loaded with that selection (``load_step(..., solid=wanted)``)."""
     loaded = getattr(model, "selection", None)
-    if wanted is None or (loaded is not None and _same_selection(loaded, wanted)):
+    if wanted is None or (type(loaded) is type(wanted) and loaded == wanted):
         return list(range(len(model.solids)))
     return _select([s.name for s in model.solids], wanted,
                    [getattr(s, "path", s.name) for s in model.solids])
-
-
-def _same_selection(a, b) -> bool:
-    return type(a) is type(b) and a == b
 
 
 def _check_positive(name, x):
@@ -3767,30 +3763,20 @@ def _own_faces(ps: PatchSet) -> PatchSet:
     fuzzing, session 20); each patch a face of its own made every patch boundary of a
     smooth surface structure (the raw 8448-patch NURBS sphere: 1M rays at 1e-4, not
     converged, where one face needs 65k)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     face = np.asarray(ps.face, np.int64)
     own = np.flatnonzero(face < 0)
     if own.size == 0:
         return ps
-    # Union-find over the smooth edges among those patches
-    root = np.arange(own.size)
-    local = np.full(face.size, -1, np.int64)
-    local[own] = np.arange(own.size)
-
-    def find(a):
-        while root[a] != a:
-            root[a] = root[root[a]]
-            a = root[a]
-        return a
-
-    cp = np.asarray(ps.control_points, float)
-    for p, q in _smooth_edges(cp[own]):
-        a, b = find(p), find(q)
-        if a != b:
-            root[max(a, b)] = min(a, b)
-    comp = np.array([find(a) for a in range(own.size)], np.int64)
-    _, ids = np.unique(comp, return_inverse=True)
+    # The sets: connected components of the graph of smooth edges, numbered in the order
+    # of their first patch
+    e = _smooth_edges(np.asarray(ps.control_points, float)[own])
+    n = own.size
+    _, ids = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])),
+                                             shape=(n, n)), directed=False)
     key = face.copy()
-    key[own] = (face.max() + 1) + ids.reshape(-1)
+    key[own] = (face.max() + 1) + ids
     return PatchSet(ps.control_points, ps.solid, key, ps.sign, ps.param_map)
 
 

@@ -23,6 +23,22 @@ def cube(lo=(0, 0, 0), size=1.0):
                                 size * np.asarray(b, float)) for c, a, b in _CUBE_FACES])
 
 
+def tetrahedron(A, B, C, D):
+    """(4, 4, 4, 3): each triangle a patch with its edge u = 0 collapsed onto a vertex,
+    wound outward."""
+    V = [np.asarray(x, float) for x in (A, B, C, D)]
+    cen = sum(V) / 4
+    out = []
+    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+        p, q, r = V[i], V[j], V[k]
+        if np.dot(np.cross(q - p, r - p), p - cen) < 0:
+            q, r = r, q
+        a = np.arange(4)[:, None, None] / 3.0
+        b = np.arange(4)[None, :, None] / 3.0
+        out.append((1 - a) * p + a * ((1 - b) * q + b * r))
+    return np.stack(out)
+
+
 def bulged_cube(bulge=0.25):
     """(6, 4, 4, 3): the unit cube with each face's four inner control points pushed out.
 

@@ -730,22 +730,6 @@ def test_fit_tolerance_follows_the_mass_tolerance():
     assert "--max-rays" in w
 
 
-def _tetrahedron(A, B, C, D):
-    """(4, 4, 4, 3): each triangle a patch with its edge u = 0 collapsed onto a vertex,
-    wound outward."""
-    V = [np.asarray(x, float) for x in (A, B, C, D)]
-    cen = sum(V) / 4
-    out = []
-    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
-        p, q, r = V[i], V[j], V[k]
-        if np.dot(np.cross(q - p, r - p), p - cen) < 0:
-            q, r = r, q
-        a = np.arange(4)[:, None, None] / 3.0
-        b = np.arange(4)[None, :, None] / 3.0
-        out.append((1 - a) * p + a * ((1 - b) * q + b * r))
-    return np.stack(out)
-
-
 @pytest.mark.parametrize("which", ["cube", "tetrahedron"])
 def test_raw_patches_are_faces_of_their_own(which):
     # (a helper's fuzzing, session 20) a raw patch set puts every patch under face -1, and
@@ -753,11 +737,11 @@ def test_raw_patches_are_faces_of_their_own(which):
     # across the solid's edges: the unit cube 8.4e-6 off at tolerance 1e-6 on an estimate
     # of 1.9e-7, "converged", at every tolerance from 1e-4 down; the tetrahedron 2.0e-6 on
     # 1.1e-6
-    from solids import cube
+    from solids import cube, tetrahedron
     if which == "cube":
         P, V, c = cube(), 1.0, np.full(3, 0.5)
     else:
-        P = _tetrahedron([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1])
+        P = tetrahedron([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1])
         V, c = 1.0 / 6.0, np.full(3, 0.25)
     for tol in (1e-4, 1e-6):
         r = mass_properties(P, tol).total

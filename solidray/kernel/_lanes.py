@@ -180,10 +180,9 @@ def _take_pair(lane, next_pair, hit, plp, pq, pair_slot, counts, qv, ls, lp):
 
 @njit(**CALL)
 def _steps(world_frame, guard, max_depth, max_results, max_nodes, stages, depth_pad, store,
-           widen, step,
-           pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv, code, sel, ls,
-           counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot, next_pair,
-           active, n_res):
+           widen, step, pad_step, fast_ok, qv, gv, kb, st_q, st_m, st_b, st_n, lp, bv, tv,
+           code, sel, ls, counts, overflow, pf, res_i, res_f, nrm, hit, plp, pq, pair_slot,
+           next_pair, active, n_res):
     """The main loop of :func:`search_pairs`, from its state (the arrays, ``next_pair``,
     ``active``, ``n_res``; ``active`` -1 on the first call: load a pair into every lane
     first), until every lane is idle or the result tables ``res_i, res_f`` could not take
