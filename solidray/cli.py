@@ -26,8 +26,17 @@ class UsageError(ValueError):
     """Bad command-line input: reported as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with bad usage reported as one line (naming ``-h`` for the usage) rather
+    than the usage block and then the line: the same shape as every other bad input.
+    Subcommand parsers are of this class too (``add_subparsers`` makes them so)."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def _parser(argv):
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="solidray",
         description="Mass properties of solids bounded by bicubic patches, by ray casting "
                     "on a software model of the Pulleyblank-Kapenga ray/patch chip.")

@@ -1335,9 +1335,26 @@ def test_cli_absurd_options(commands, argv, capsys):
         commands(["massprops", str(MODELS / "sphere.step")] + argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    # argparse: the usage, then one line naming the problem
-    assert err[-1].startswith("solidray massprops: error: argument --")
-    assert "positive" in err[-1]
+    # one line naming the problem (argparse's usage block left to -h)
+    assert len(err) == 1 and err[0].startswith("solidray massprops: error: argument --")
+    assert "positive" in err[0] and err[0].endswith("(see solidray massprops -h)")
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["massprops"], "required: file"),
+    (["massprops", "x.step", "--bogus"], "unrecognized arguments: --bogus"),
+    (["massprops", "x.step", "--tolerance", "abc"], "not a number"),
+    ([], "required: COMMAND"),
+    (["nosuchcommand"], "invalid choice"),
+])
+def test_cli_usage_errors_are_one_line(commands, argv, words, capsys):
+    with pytest.raises(SystemExit) as exc:
+        commands(argv)
+    assert exc.value.code == 2
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert cap.out == "" and len(err) == 1, err
+    assert err[0].startswith("solidray") and ": error: " in err[0] and words in err[0]
 
 
 def test_cli_direction(commands, capsys):
@@ -1350,7 +1367,8 @@ def test_cli_direction(commands, capsys):
     with pytest.raises(SystemExit) as exc:
         commands(["massprops", str(MODELS / "cone.step"), "--direction", "1,0"])
     assert exc.value.code == 2
-    assert "--direction" in capsys.readouterr().err.strip().splitlines()[-1]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--direction" in err[0]
 
 
 def test_a_solid_asked_for_is_the_only_one_fitted():
