@@ -83,6 +83,9 @@ def solids():
     yield "text", wp().text("CAD 42", 10, 3)
     yield "cup_shell", wp().cylinder(30, 10).faces(">Z").shell(-1.0)
     yield "thin_tube", wp().circle(10).circle(9.8).extrude(40)
+    # (session 22's sweep: a 2 in x 0.065 in stainless tube 25 in long, as in a DEX
+    # ST-Developer pipe assembly; its four long silhouettes lie 1.65 mm apart in pairs)
+    yield "long_tube", wp("XZ").circle(25.4).circle(23.749).extrude(635)
     yield "oring_groove", cq.Solid.makeCylinder(10, 20, cq.Vector(0, 0, -10)).cut(
         cq.Solid.makeTorus(10, 1.5))
     yield "hole_tangent_wall", wp().box(20, 20, 10).faces(">Z").workplane().center(5, 0).hole(10)
