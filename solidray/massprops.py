@@ -39,8 +39,9 @@ of the two groups' models of the ray sums switched on across the line where they
 faces, fitted to those degrees where each group's rays pin them down: :func:`_fit_poly`);
 a fold (one group has an extra pair of crossings of *one* face, which merge at the
 silhouette) is ``sqrt(L_+)`` times models of the pair's means of t and t^2, with ``L`` a
-model of the pair's squared length (smooth across the fold): quadratics where the
-group's rays pin them down (the fold then lies on a conic), else planes.  ``g`` is
+model of the pair's squared length (smooth across the fold), all relative to the other
+group's ray sums extended across the fold: quadratics where the groups' rays pin them
+down (the fold then lies on a conic), else planes.  ``g`` is
 integrated over the cell (:func:`_model_integral` for a line, :func:`_conic_integral` for
 a conic), the rules integrate only ``f - g``: the value is
 ``int g + R(f - g)`` for both the cell's own rule and its children's, so the difference of
@@ -1243,7 +1244,8 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     A cell whose rays fall in exactly two structure groups A and B (signatures) is modelled
     as a smooth part plus one singular part ``g``.  If A's faces are B's with two
     consecutive crossings of *one* face inserted, the cell holds a fold (silhouette) where
-    that pair merges: with B's plane model extended into A, the pair's signed length
+    that pair merges: with B's model extended into A (a quadratic where B's rays pin it
+    down, else a plane), the pair's signed length
     ``l`` has ``l^2`` smooth, modelled by L, and ``g_k = sqrt(L_+) c_k(a, b)`` with
     ``c_k`` models of the pair's part of T_k over |l|.  Otherwise, if A and B cross
     equally many faces (one face replaced by another: a projected edge) or A's are B's
@@ -1430,10 +1432,20 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 else:
                     resid[i] = abs(T[k, i, 0] - _poly(pB, x[i], y[i]))
         else:
+            # B's ray sums, extended into A: quadratics where B's rays pin them down
+            # (B's chord is curved near a second silhouette or across a curved face: a
+            # plane's misfit there was charged as the fold line's uncertainty), else planes
+            pBq = np.zeros((3, 10))
+            for q in range(3):
+                pg, okg = _fit_poly(x, y, T[k, :, q], inB, 2, pivot_min)
+                if okg:
+                    pBq[q] = pg
+                else:
+                    pBq[q, :3] = cB[q]
             d = np.zeros((r, 3))
             for i in range(r):
                 for q in range(3):
-                    d[i, q] = T[k, i, q] - (cB[q, 0] + cB[q, 1] * x[i] + cB[q, 2] * y[i])
+                    d[i, q] = T[k, i, q] - _poly(pBq[q], x[i], y[i])
             sg = 0.0
             for i in range(r):
                 if inA[i]:

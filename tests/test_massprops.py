@@ -168,6 +168,60 @@ def test_quadrature_sphere_fine(singular):
         assert q.modelled[2] > 0           # fold models were used
 
 
+def shell_caster(frame, center, R, r):
+    """A hollow sphere (outer radius R, inner r): rays that cross the outer sphere only
+    (faces 0, 0) or both (0, 1, 1, 0: the inner face, 1, entered and left inside)."""
+    d = frame.axes[2]
+
+    def sums(t0, t1, m):
+        L = np.where(m, t1 - t0, 0.0)
+        return np.column_stack([L, 0.5 * L * (t0 + t1), L * (t0 * t0 + t0 * t1 + t1 * t1) / 3])
+
+    def cast(a, b):
+        o = frame.origins(a, b)
+        oc = o - center
+        bq = oc @ d
+        q2 = (oc * oc).sum(axis=1)
+        do, di = bq * bq - q2 + R * R, bq * bq - q2 + r * r
+        ho, hi = do > 0, di > 0
+        so, si = np.sqrt(np.where(ho, do, 0.0)), np.sqrt(np.where(hi, di, 0.0))
+        T = (sums(-bq - so + frame.t_start, -bq + so + frame.t_start, ho)
+             - sums(-bq - si + frame.t_start, -bq + si + frame.t_start, hi & ho))
+        both = ho & hi
+        faces = np.full((a.shape[0], 16), -1, np.int64)
+        faces[ho & ~hi, :2] = 0
+        faces[both, :4] = [0, 1, 1, 0]
+        return SimpleNamespace(T=T, sig=np.where(both, 2, ho.astype(np.int64)),
+                               bad=np.zeros(a.shape[0], bool),
+                               bounds=np.zeros((a.shape[0], 3, 3)), inconsistent=0, repaired=0,
+                               ncross=np.where(both, 4, 2 * ho.astype(np.int64)), faces=faces)
+
+    return cast
+
+
+def test_thin_shell_folds_on_a_curved_chord():
+    """A spherical shell 3% of its radius thick: next to the inner silhouette the rays that
+    miss the hollow (B) have a chord still curved by the outer silhouette nearby, so the
+    fold model extends B's ray sums into the hollow's side as quadratics where B's rays pin
+    them down (a plane's misfit was charged as the fold line's uncertainty: 339k rays at
+    1e-4, now 260k, and 1.00M at 1e-5, now 721k).  The estimate must still hold."""
+    c, R = np.array([3.0, -2.0, 1.0]), 2.0
+    r = 0.97 * R
+    corners = np.array([[c[0] + sx * R, c[1] + sy * R, c[2] + sz * R]
+                        for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    fr = ray_frame(corners)
+    V = 4 / 3 * math.pi * (R ** 3 - r ** 3)
+    exact = np.zeros(10)
+    exact[0] = V
+    exact[4:7] = 4 / 3 * math.pi * (R ** 5 - r ** 5) / 5
+    q = integrate_rays(shell_caster(fr, c, R, r), fr, 1e-4, max_rays=600_000)
+    assert q.converged and q.modelled[2] > 0        # fold models were used
+    err = np.abs(q.moments - exact)
+    est = q.errors["quadrature"]
+    assert np.all(err[[0, 4, 5, 6]] <= est[[0, 4, 5, 6]])
+    assert err[0] <= 1e-4 * V and q.rays < 300_000
+
+
 @pytest.mark.parametrize("kind", [1, 2])
 def test_model_integral_against_brute_force(kind):
     from solidray.massprops import _gauss, _model_integral, _model_value, _poly
