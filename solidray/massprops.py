@@ -1253,7 +1253,9 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
     is continuous with a kink: the models of A's and B's ray sums (least squares) meet
     where L = T0_B - T0_A = 0, ``g = (T_B - T_A)(a, b) [L > 0]``.  The models are
     quadratics (L, the fold's c_k, the kink's T0 and T1; the kink's T2 a cubic) where the
-    group's rays pin them down (:func:`_fit_poly`), else planes: L = 0 is then a conic
+    group's rays pin them down (:func:`_fit_poly`), else planes (a kink side whose faces
+    are all planes has T0 exactly a plane, and the other side's quadratic still makes L
+    one): L = 0 is then a conic
     (:func:`_conic_integral`), else a line (:func:`_model_integral`).  The correction of a
     rule R is ``int g - R(g)``, so R(f) + correction = int g + R(f - g): the rule only
     integrates the (smoother) rest.  The models are accepted only if L separates the
@@ -1416,6 +1418,19 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                                                  face_planar)
                              or _across_pinned(x, y, inB, g1, g2, pivot_min))):
                     continue
+            # A side that crosses planes only has T0 exactly linear: its plane is exact, and
+            # the other side's quadratic still bends the line (a plate's face beside a
+            # hole's wall, its rays too few for a quadratic of their own)
+            if kink_conic and okA != okB:
+                if not okA and _planar_side(faces, nc, k, ia if sa == s0 else ib, face_planar):
+                    pA[:] = 0.0
+                    pA[:3] = cA[0]
+                    okA = True
+                elif not okB and _planar_side(faces, nc, k, ib if sa == s0 else ia,
+                                              face_planar):
+                    pB[:] = 0.0
+                    pB[:3] = cB[0]
+                    okB = True
             if okA and okB and _graph_conic(pB - pA):
                 quad = True
                 cn[0] = pB - pA
