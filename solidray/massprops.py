@@ -1680,6 +1680,17 @@ class InconsistentSolidError(ValueError):
         self.reasons = dict(reasons or {})
 
 
+class _FitTooCoarse(Exception):
+    """Raised by :func:`integrate_rays` (with ``refit``) after its base cells when the fit
+    term alone takes more than the share of the tolerance it was given: the caller fits
+    the solid again, more closely, before casting more.  ``ratio``: the fit term over the
+    tolerance (the largest over volume, centre and inertia)."""
+
+    def __init__(self, ratio):
+        super().__init__(f"fit term {ratio:.3g}x the tolerance")
+        self.ratio = float(ratio)
+
+
 class EmptySolidError(ValueError):
     """The first pass of rays finds no volume inside a solid's box.
 
@@ -1960,7 +1971,8 @@ class _Corners:
 def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False,
                    gauss_points=GAUSS_POINTS, max_rays=None, progress=None,
                    fixed_errors=None, singular=True, probes=None,
-                   footprints=None, face_planar=None, threads=None) -> QuadratureResult:
+                   footprints=None, face_planar=None, threads=None,
+                   refit=None) -> QuadratureResult:
     """Adaptive quadtree quadrature of the ray integrals over the projection plane.
 
     Parameters
@@ -2003,6 +2015,10 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     threads : int, optional
         Threads for the cells' kink and fold corrections (None: one); the result does
         not depend on it.
+    refit : ((10,) float, float), optional
+        The fit term's moment bounds and the most of the tolerance it may take: past it,
+        :class:`_FitTooCoarse` is raised once the base cells give the volume and inertia
+        it is measured against (before the edge probes and any refinement).
 
     Returns
     -------
@@ -2128,6 +2144,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
+    # Is the fit close enough for the tolerance?  (Measured against the base cells'
+    # volume and inertia, as the budget below; an empty solid is refused there)
+    if refit is not None:
+        Qb = Q_l.rows.sum(axis=0)
+        if Qb[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * float(
+                np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo):
+            r_fit = _budget_ratio(Qb, np.abs(np.asarray(refit[0], float)), frame,
+                                  _moment_scales(Qb, frame, volume_only), tolerance,
+                                  volume_only)
+            if r_fit > refit[1]:
+                raise _FitTooCoarse(r_fit)
     # Edge probes, cast once (an inconsistent one is left out: it says nothing)
     edge_pr = None
     if probes is not None and len(probes[0]):
@@ -3412,15 +3439,9 @@ def _prepare(source, solid, tolerance):
         shared = {n for n, c in collections.Counter(everyone).items() if c > 1}
         out = []
         for i in idx:
-            sm = model.solid_model(i)
-            # (the gaps a face is defined to: its edges' distance from it, and the gaps
-            # between its loops' consecutive edges)
-            fe = np.array([(f.fit_error, max(getattr(f, "edge_gap", 0.0),
-                                             getattr(f, "loop_gap", 0.0)))
-                           for f in sm.faces], float).reshape(-1, 2)
             label = (getattr(model.solids[i], "path", "") or names[i]
                      if names[i] in shared else names[i])
-            out.append((label, sm, sm.patches, fe))
+            out.append(_part_of(model.solid_model(i), label))
         # each solid's fit tolerance relative to its own diagonal, as it was fitted
         fit_rel = [float(sm.tolerance) / float(sm.length_scale)
                    if hasattr(sm, "tolerance") and hasattr(sm, "length_scale") else None
@@ -3444,6 +3465,41 @@ def _prepare(source, solid, tolerance):
                        sub.param_map)
         out.append((names[i], sub, sub, np.zeros((0, 2))))
     return out, "", file, warnings, import_s, [None] * len(out), None
+
+
+def _part_of(sm, label):
+    """A :func:`_prepare` part of one solid's model ``sm``: (label, model, patches, per
+    face (fit error, gap) (F, 2))."""
+    # (the gaps a face is defined to: its edges' distance from it, and the gaps between
+    # its loops' consecutive edges)
+    fe = np.array([(f.fit_error, max(getattr(f, "edge_gap", 0.0), getattr(f, "loop_gap", 0.0)))
+                   for f in sm.faces], float).reshape(-1, 2)
+    return label, sm, sm.patches, fe
+
+
+def _refit_part(part, fit_rel, ratio):
+    """``part`` (of :func:`_prepare`, fitted to ``fit_rel`` of its solid's diagonal, its
+    fit term ``ratio`` times the tolerance) fitted again from its STEP file, so that the
+    fit term takes about ``MASSPROPS_REFIT_TARGET`` of the tolerance (the term scales with
+    the fit tolerance), and that relative fit tolerance; (None, None) where the file cannot
+    be read again as the same one solid, or the fit is as close as it goes
+    (``FIT_TOLERANCE_MIN_REL``)."""
+    label, sm, _, _ = part
+    path = getattr(sm, "path", None)
+    new = max(tolerances.FIT_TOLERANCE_MIN_REL,
+              fit_rel * tolerances.MASSPROPS_REFIT_TARGET / ratio)
+    sol = sm.solids[0] if getattr(sm, "solids", None) else None
+    key = (getattr(sol, "path", "") or getattr(sol, "name", "")) if sol is not None else ""
+    if not path or not key or not new < fit_rel or not os.path.isfile(path):
+        return None, None
+    from .cad_import import load_step
+    try:
+        again = load_step(path, relative_tolerance=new, solid=key)
+    except (ValueError, OSError):
+        return None, None
+    if len(again.solids) != 1:
+        return None, None
+    return _part_of(again.solid_model(0), label), new
 
 
 def _coarse_fit_note(fit_rel) -> str:
@@ -3511,7 +3567,8 @@ def _check_max_rays(x):
 
 def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, solid=None,
                     config: KernelConfig | None = None, refine=True, threads=None,
-                    max_rays=None, progress=None, direction=None) -> MassProperties:
+                    max_rays=None, progress=None, direction=None,
+                    refit=None) -> MassProperties:
     """Mass properties of solids by adaptive ray casting.
 
     Parameters
@@ -3547,12 +3604,19 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         The rays' direction for every solid (need not be unit length).  Default: per solid,
         :func:`choose_direction` (DIRECTION unless the solid has faces along it or shows
         it much of its surface edge-on).
+    refit : bool, optional
+        Fit a solid again, more closely, where the fit term alone would take more than
+        ``MASSPROPS_REFIT_SHARE`` of the tolerance (a thin wall: its area is large for its
+        volume), reading its file again (:func:`_refit_part`).  Default: for a STEP path,
+        which this call imports, and not for a model, whose fit is the caller's.
 
     Returns
     -------
     MassProperties
     """
     tolerance = _check_tolerance(tolerance)
+    if refit is None:
+        refit = isinstance(source, (str, os.PathLike))
     direction = _check_direction(direction)
     density = _check_density(density)
     max_rays = _check_max_rays(max_rays)
@@ -3569,18 +3633,31 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     results = []
     all_m = []
     n_parts = len(parts)
-    for k, (name, src, ps, fit_of) in enumerate(parts):
+    for k, part in enumerate(parts):
+        name, src, ps, fit_of = part
         t0 = time.perf_counter()
         prog = None
         if progress is not None:
             def prog(rays, ratio, k=k, name=name):
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
+        share = tolerances.MASSPROPS_REFIT_SHARE if refit and fit_rel[k] else None
         try:
-            frame, _, fixed, q = _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine,
-                                                 threads, volume_only=volume_only,
-                                                 max_rays=max_rays, progress=prog,
-                                                 direction=direction)
+            try:
+                frame, _, fixed, q = _solid_quadrature(
+                    src, ps, fit_of, tolerance, cfg, rcfg, refine, threads,
+                    volume_only=volume_only, max_rays=max_rays, progress=prog,
+                    direction=direction, refit_share=share)
+            except _FitTooCoarse as too:
+                # Fit it again, closer, from its file (where it cannot be, as it is)
+                again, rel = _refit_part(part, fit_rel[k], too.ratio)
+                if again is not None:
+                    name, src, ps, fit_of = again
+                    fit_rel[k] = rel
+                frame, _, fixed, q = _solid_quadrature(
+                    src, ps, fit_of, tolerance, cfg, rcfg, refine, threads,
+                    volume_only=volume_only, max_rays=max_rays, progress=prog,
+                    direction=direction)
         except InconsistentSolidError as e:
             hint = _coarse_fit_note(fit_rel[k])
             raise InconsistentSolidError(
@@ -3814,12 +3891,14 @@ def _own_faces(ps: PatchSet) -> PatchSet:
 
 
 def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
-                      volume_only=False, max_rays=None, progress=None, direction=None):
+                      volume_only=False, max_rays=None, progress=None, direction=None,
+                      refit_share=None):
     """One solid's ray frame, caster, terms known before casting ({"fit", "gaps"}: (10,)
     each) and :class:`QuadratureResult`, as :func:`mass_properties` computes them
     (``src, ps, fit_of`` a part of :func:`_prepare`, ``fit_of`` its (F, 2) per-face fit
     errors and edge gaps; ``cfg, rcfg`` the chip's and the repair casts' configurations;
-    ``direction`` the rays', default :func:`choose_direction`'s)."""
+    ``direction`` the rays', default :func:`choose_direction`'s; ``refit_share``: raise
+    :class:`_FitTooCoarse` where the fit term takes more of the tolerance)."""
     _check_scale(ps)
     if direction is None:
         direction = choose_direction(ps.control_points, ps.face)
@@ -3834,7 +3913,8 @@ def _solid_quadrature(src, ps, fit_of, tolerance, cfg, rcfg, refine, threads, *,
                        progress=progress, fixed_errors=fixed["fit"] + fixed["gaps"],
                        probes=edge_probes(src, ps, frame, tolerance),
                        footprints=footprints(src, keyed, frame), face_planar=_planar_faces(src),
-                       threads=_n_threads(threads))
+                       threads=_n_threads(threads),
+                       refit=None if refit_share is None else (fit, refit_share))
     return frame, cast, fixed, q
 
 
@@ -4055,7 +4135,8 @@ def run(args) -> int:
             mp = mass_properties(model, tol, rho, volume_only=args.volume_only,
                                  solid=args.solid, threads=getattr(args, "threads", None),
                                  max_rays=max_rays, progress=bar,
-                                 direction=getattr(args, "direction", None))
+                                 direction=getattr(args, "direction", None),
+                                 refit=True)   # (this command imported it, at the default fit)
     finally:
         bar.close()
     mp.import_seconds = t_import

@@ -306,6 +306,19 @@ MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 #: 0.55.)
 MASSPROPS_STEP_ERROR_FACTOR = 1.0
 
+#: A solid whose fit term alone (area x fit error per face, propagated like the estimate)
+#: would take more than this share of the tolerance, measured on the base cells, is
+#: fitted again before anything more is cast, to aim the term at MASSPROPS_REFIT_TARGET of
+#: it (massprops._refit_part; the term scales with the fit tolerance), no closer than
+#: FIT_TOLERANCE_MIN_REL.  The fit tolerance that a mass tolerance asks for
+#: (fit_tolerance_rel) is sized for compact parts, whose diagonal x area / volume is
+#: 10-60; a thin wall's is far larger (a 2 in x 0.065 in tube 25 in long: 773), and there
+#: the fit term alone was 1.3x the volume's and 5.8x the inertia's tolerance at 1e-5 and
+#: 1e-6: no number of rays could meet it (session 22's sweep).  On models/ at 1e-6 the
+#: largest share is the cone's inertia, 0.40: none of them is fitted again.
+MASSPROPS_REFIT_SHARE = 0.5
+MASSPROPS_REFIT_TARGET = 0.1
+
 #: Each round splits the leaves with the largest estimates until the others' sum is at
 #: most this share of what the budget allows (a work setting: the stopping test does not
 #: depend on it).  The split leaves' children then have to fit in the rest, so a share

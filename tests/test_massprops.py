@@ -1916,3 +1916,48 @@ def test_footprints_hold_their_faces(name):
     else:
         assert n_all == len(model.patches) * 16 and not (~on).any()
 
+
+
+def test_a_thin_tube_is_fitted_again_closely_enough(tmp_path):
+    """Session 22's sweep: a 2 in x 0.065 in tube 25 in long (diagonal x area / volume 773,
+    where compact parts have 10-60).  At the fit a tolerance of 1e-4 asks for, its fit term
+    alone took 1.3x the volume's and 5.8x the inertia's tolerance at 1e-5, and 0.58 of the
+    inertia's at 1e-4, which stopped at the 1M-ray budget, not converged; it is now fitted
+    again until the term is about MASSPROPS_REFIT_TARGET of the tolerance."""
+    import cadquery as cq
+    tmp = tmp_path / "thin_tube.step"
+    cq.exporters.export(cq.Workplane("XZ").circle(25.4).circle(23.749).extrude(635), str(tmp))
+    exact = math.pi * (25.4 ** 2 - 23.749 ** 2) * 635
+    mp = mass_properties(tmp, 1e-4)
+    s = mp.solids[0]
+    assert s.converged and not mp.warnings
+    terms = s.error_estimate["terms"]
+    assert terms["fit"]["inertia"] <= tolerances.MASSPROPS_REFIT_SHARE * 1e-4 * max(
+        s.principal_moments)
+    assert abs(s.volume - exact) <= s.error_estimate["volume"] <= 1e-4 * s.volume
+    # a model given as it was imported keeps its fit (the caller's)
+    model = load_step(tmp, relative_tolerance=tolerances.fit_tolerance_rel(1e-5))
+    n = len(model.patches)
+    kept = mass_properties(model, 1e-5, max_rays=20_000)
+    assert kept.solids[0].patches == n == len(model.patches)
+    assert kept.solids[0].error_estimate["terms"]["fit"]["volume"] > 1e-5 * kept.total.volume
+
+
+def test_refit_reads_the_solid_again(monkeypatch):
+    """With a share that every fit exceeds, each solid of a path is fitted again (more
+    patches), once, and the answer still holds its estimate; a model is not, unless asked."""
+    monkeypatch.setattr(tolerances, "MASSPROPS_REFIT_SHARE", 1e-12)
+    monkeypatch.setattr(tolerances, "MASSPROPS_REFIT_TARGET", 1e-30)  # (to the finest fit)
+    path = MODELS / "assembly_two.step"
+    plain = mass_properties(load_step(path, relative_tolerance=tolerances.fit_tolerance_rel(1e-2)),
+                            1e-2)
+    again = mass_properties(path, 1e-2)
+    asked = mass_properties(load_step(path, relative_tolerance=tolerances.fit_tolerance_rel(1e-2)),
+                            1e-2, refit=True)
+    ref = {s.name: s for s in plain.solids}
+    for s in again.solids:
+        assert s.name in ref and s.patches >= ref[s.name].patches
+    assert sum(s.patches for s in again.solids) > sum(s.patches for s in plain.solids)
+    assert [s.patches for s in asked.solids] == [s.patches for s in again.solids]
+    exact = 8000.0 + math.pi * 4.0 ** 2 * 25.0
+    assert abs(again.total.volume - exact) <= again.total.error_estimate["volume"]
