@@ -408,6 +408,22 @@ class Model:
             raise RuntimeError("the OCCT solids are not kept on this model (pickled copy?)")
         return self._occt_solids[index]
 
+    def refit(self, index: int, relative_tolerance: float) -> "Model":
+        """Solid ``index`` fitted again, to ``relative_tolerance`` of its own diagonal, from
+        the OCCT solid kept at import (the file is not read again), as a one-solid model
+        (this one is not changed)."""
+        if self._occt_solids is None:
+            raise RuntimeError("the OCCT solids are not kept on this model (pickled copy?)")
+        rel = float(relative_tolerance)
+        if not (rel > 0.0 and math.isfinite(rel)):
+            raise CadImportError(f"{self.path}: fit tolerance must be positive, got {rel}")
+        sol = self.solids[index]
+        shape = self._occt_solids[index]
+        it = _SolidItem(sol.name, sol.path, shape, sol.note, _bbox_corners([shape]))
+        return _fit_solids(self.path, [it], None, rel, [], time.perf_counter(),
+                           self.file_unit, self.length_scale, self.all_solid_names,
+                           sol.path or sol.name)
+
     def solid_model(self, index: int) -> "Model":
         """A model holding only solid ``index`` (re-indexed from 0), with that solid's fit
         tolerance and length scale."""
@@ -2114,7 +2130,16 @@ def load_step(path, tolerance=None, *, relative_tolerance=tolerances.FIT_TOLERAN
     t = float(tolerance) if tolerance is not None else rel * scale
     if not (t > 0.0 and math.isfinite(t)):
         raise CadImportError(f"{path}: fit tolerance must be positive, got {t}")
+    return _fit_solids(path, chosen, tolerance, rel, warnings, t_start, file_unit, scale,
+                       all_names, solid)
 
+
+def _fit_solids(path, chosen, tolerance, rel, warnings, t_start, file_unit, scale,
+                all_names, solid):
+    """The :class:`Model` of the solid items ``chosen`` (:class:`_SolidItem`, with their
+    boxes), each fitted to ``tolerance`` mm or, where None, to ``rel`` of its own
+    diagonal; ``warnings`` (a list, extended) and the rest are the model's
+    (:func:`load_step`, :meth:`Model.refit`)."""
     solids, faces, sets, occt_faces, occt_solids = [], [], [], [], []
     for it in chosen:
         # Compute this solid's fit tolerance: relative to its own size

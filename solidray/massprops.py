@@ -3479,27 +3479,21 @@ def _part_of(sm, label):
 
 def _refit_part(part, fit_rel, ratio):
     """``part`` (of :func:`_prepare`, fitted to ``fit_rel`` of its solid's diagonal, its
-    fit term ``ratio`` times the tolerance) fitted again from its STEP file, so that the
+    fit term ``ratio`` times the tolerance) fitted again from the OCCT solid its import
+    kept (:meth:`solidray.cad_import.Model.refit`: the file is not read again), so that the
     fit term takes about ``MASSPROPS_REFIT_TARGET`` of the tolerance (the term scales with
-    the fit tolerance), and that relative fit tolerance; (None, None) where the file cannot
-    be read again as the same one solid, or the fit is as close as it goes
+    the fit tolerance), with that relative fit tolerance and the new fit's warnings;
+    (None, None, []) where the model keeps no OCCT solid, or the fit is as close as it goes
     (``FIT_TOLERANCE_MIN_REL``)."""
     label, sm, _, _ = part
-    path = getattr(sm, "path", None)
     new = max(tolerances.FIT_TOLERANCE_MIN_REL,
               fit_rel * tolerances.MASSPROPS_REFIT_TARGET / ratio)
-    sol = sm.solids[0] if getattr(sm, "solids", None) else None
-    key = (getattr(sol, "path", "") or getattr(sol, "name", "")) if sol is not None else ""
-    if not path or not key or not new < fit_rel or not os.path.isfile(path):
-        return None, None
-    from .cad_import import load_step
-    try:
-        again = load_step(path, relative_tolerance=new, solid=key)
-    except (ValueError, OSError):
-        return None, None
-    if len(again.solids) != 1:
-        return None, None
-    return _part_of(again.solid_model(0), label), new
+    if not new < fit_rel or getattr(sm, "_occt_solids", None) is None:
+        return None, None, []
+    again = sm.refit(0, new)
+    old = set(sm.warnings)
+    return (_part_of(again.solid_model(0), label), new,
+            [w for w in again.warnings if w not in old])
 
 
 def _coarse_fit_note(fit_rel) -> str:
@@ -3607,8 +3601,9 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
     refit : bool, optional
         Fit a solid again, more closely, where the fit term alone would take more than
         ``MASSPROPS_REFIT_SHARE`` of the tolerance (a thin wall: its area is large for its
-        volume), reading its file again (:func:`_refit_part`).  Default: for a STEP path,
-        which this call imports, and not for a model, whose fit is the caller's.
+        volume), from the OCCT solid its import kept (:func:`_refit_part`).  Default: for
+        a STEP path, which this call imports, and not for a model, whose fit is the
+        caller's.
 
     Returns
     -------
@@ -3650,10 +3645,11 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                     direction=direction, refit_share=share)
             except _FitTooCoarse as too:
                 # Fit it again, closer, from its file (where it cannot be, as it is)
-                again, rel = _refit_part(part, fit_rel[k], too.ratio)
+                again, rel, notes = _refit_part(part, fit_rel[k], too.ratio)
                 if again is not None:
                     name, src, ps, fit_of = again
                     fit_rel[k] = rel
+                    warnings += notes
                 frame, _, fixed, q = _solid_quadrature(
                     src, ps, fit_of, tolerance, cfg, rcfg, refine, threads,
                     volume_only=volume_only, max_rays=max_rays, progress=prog,

@@ -1943,15 +1943,24 @@ def test_a_thin_tube_is_fitted_again_closely_enough(tmp_path):
     assert kept.solids[0].error_estimate["terms"]["fit"]["volume"] > 1e-5 * kept.total.volume
 
 
-def test_refit_reads_the_solid_again(monkeypatch):
-    """With a share that every fit exceeds, each solid of a path is fitted again (more
-    patches), once, and the answer still holds its estimate; a model is not, unless asked."""
+def test_refit_fits_the_kept_solid_again(monkeypatch):
+    """With a share that every fit exceeds, each solid of a path whose fit term is not zero
+    is fitted again (more patches), once, from the OCCT solid its import kept (the file is
+    read once), and the answer still holds its estimate; a model is not, unless asked."""
+    from solidray import cad_import
     monkeypatch.setattr(tolerances, "MASSPROPS_REFIT_SHARE", 1e-12)
     monkeypatch.setattr(tolerances, "MASSPROPS_REFIT_TARGET", 1e-30)  # (to the finest fit)
+    reads = []
+    real = cad_import.read_step
+    # (load_step's call; read_step calls itself once more inside, without messages)
+    monkeypatch.setattr(cad_import, "read_step",
+                        lambda *a, **k: (reads.append(a) if len(a) > 1 else None) or real(*a, **k))
     path = MODELS / "assembly_two.step"
     plain = mass_properties(load_step(path, relative_tolerance=tolerances.fit_tolerance_rel(1e-2)),
                             1e-2)
+    reads.clear()
     again = mass_properties(path, 1e-2)
+    assert len(reads) == 1
     asked = mass_properties(load_step(path, relative_tolerance=tolerances.fit_tolerance_rel(1e-2)),
                             1e-2, refit=True)
     ref = {s.name: s for s in plain.solids}
