@@ -1060,3 +1060,21 @@ def test_bodies_of_one_part_are_told_apart(tmp_path):
     r1 = mass_properties(path, 1e-3, solid=second)
     assert [s.name for s in r1.solids] == [second]
     assert r1.solids[0].volume == pytest.approx(r.solids[1].volume, rel=1e-3)
+
+
+def test_refit_fits_one_solid_again_from_its_kept_shape():
+    """Model.refit: solid ``index`` fitted to another relative tolerance from the OCCT
+    solid the import kept, as a one-solid model; the model itself is not changed."""
+    model = load_step(MODELS / "assembly_two.step")
+    before = (len(model.patches), [f.fit_error for f in model.faces], model.tolerance)
+    k = next(i for i, s in enumerate(model.solids) if s.name == "post")
+    fine = model.refit(k, 1e-9)
+    assert [s.name for s in fine.solids] == ["post"]
+    assert fine.solids[0].path == model.solids[k].path
+    assert fine.file_unit == model.file_unit and fine.relative_tolerance == 1e-9
+    own = model.solid_model(k)
+    assert len(fine.patches) > len(own.patches)
+    assert fine.fit_error < own.fit_error and fine.fit_error <= 1e-9 * fine.solids[0].length_scale
+    assert (len(model.patches), [f.fit_error for f in model.faces], model.tolerance) == before
+    with pytest.raises(CadImportError):
+        model.refit(k, 0.0)
