@@ -1686,9 +1686,10 @@ class _FitTooCoarse(Exception):
     the solid again, more closely, before casting more.  ``ratio``: the fit term over the
     tolerance (the largest over volume, centre and inertia)."""
 
-    def __init__(self, ratio):
+    def __init__(self, ratio, rays):
         super().__init__(f"fit term {ratio:.3g}x the tolerance")
         self.ratio = float(ratio)
+        self.rays = int(rays)   # cast before it was found (counted in the result)
 
 
 class EmptySolidError(ValueError):
@@ -2154,7 +2155,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                                   _moment_scales(Qb, frame, volume_only), tolerance,
                                   volume_only)
             if r_fit > refit[1]:
-                raise _FitTooCoarse(r_fit)
+                raise _FitTooCoarse(r_fit, counts["rays"])
     # Edge probes, cast once (an inconsistent one is left out: it says nothing)
     edge_pr = None
     if probes is not None and len(probes[0]):
@@ -3491,9 +3492,8 @@ def _refit_part(part, fit_rel, ratio):
     if not new < fit_rel or getattr(sm, "_occt_solids", None) is None:
         return None, None, []
     again = sm.refit(0, new)
-    old = set(sm.warnings)
-    return (_part_of(again.solid_model(0), label), new,
-            [w for w in again.warnings if w not in old])
+    # (a one-solid fit's warnings are all about this solid's fit)
+    return _part_of(again.solid_model(0), label), new, list(again.warnings)
 
 
 def _coarse_fit_note(fit_rel) -> str:
@@ -3637,6 +3637,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                 done = 0.0 if ratio <= 0 else min(1.0, max(0.0, 1.0 - math.log10(max(ratio, 1.0)) / 6.0))
                 progress((k + done) / n_parts, f"{name}: {rays} rays, error/target {ratio:.3g}")
         share = tolerances.MASSPROPS_REFIT_SHARE if refit and fit_rel[k] else None
+        spent = 0   # rays of a first pass given up for a refit
         try:
             try:
                 frame, _, fixed, q = _solid_quadrature(
@@ -3644,15 +3645,21 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                     volume_only=volume_only, max_rays=max_rays, progress=prog,
                     direction=direction, refit_share=share)
             except _FitTooCoarse as too:
-                # Fit it again, closer, from its file (where it cannot be, as it is)
+                # Fit it again, closer (where it cannot be, as it is), within the budget
+                spent = too.rays
                 again, rel, notes = _refit_part(part, fit_rel[k], too.ratio)
                 if again is not None:
                     name, src, ps, fit_of = again
+                    parts[k] = again
                     fit_rel[k] = rel
+                    # (its import's warnings about its fit give way to the new fit's)
+                    mine = f"{getattr(src.solids[0], 'path', '')}:"
+                    warnings[:] = [w for w in warnings if mine == ":" or not w.startswith(mine)]
                     warnings += notes
+                left = (tolerances.MASSPROPS_MAX_RAYS if max_rays is None else max_rays) - spent
                 frame, _, fixed, q = _solid_quadrature(
                     src, ps, fit_of, tolerance, cfg, rcfg, refine, threads,
-                    volume_only=volume_only, max_rays=max_rays, progress=prog,
+                    volume_only=volume_only, max_rays=max(1, left), progress=prog,
                     direction=direction)
         except InconsistentSolidError as e:
             hint = _coarse_fit_note(fit_rel[k])
@@ -3670,7 +3677,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
                             f"(charged in the error estimate's 'inconsistent' term): its "
                             f"faces leave gaps at their edges, or its shell is not closed"
                             + (f"; {hint}" if hint else ""))
-        res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays,
+        res = _solid_result(name, q.moments, errors, frame, density, refine, rays=q.rays + spent,
                             patches=len(ps), inconsistent_rays=q.inconsistent,
                             repaired_rays=q.repaired, seconds=time.perf_counter() - t0,
                             converged=q.converged, cells=q.cells, max_level=q.max_level,
@@ -3684,7 +3691,7 @@ def mass_properties(source, tolerance=1e-6, density=1.0, *, volume_only=False, s
         if not q.converged:
             budget = tolerances.MASSPROPS_MAX_RAYS if max_rays is None else max_rays
             ratio = {k: ee[k] / (tolerance * refs[k]) for k in over}
-            warnings.append(_budget_warning(name, q.rays, budget, ratio))
+            warnings.append(_budget_warning(name, q.rays + spent, budget, ratio))
         if q.converged and over:
             msg = f"{name}: the error estimate of {', '.join(over)} exceeds the tolerance"
             share = max(ee["terms"]["fit"][k] / (tolerance * refs[k]) for k in over)
