@@ -101,7 +101,9 @@ def convergence_rows(model, tolerances=(1e-1, 1e-2, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5
     fitted = {}
     for tol in tolerances:
         say(f"solidray tolerance {tol:g}")
-        mp = mass_properties(_fitted(model, tol, fitted), tol, solid=solid)
+        # (as solidray massprops: a solid whose fit term would take most of the
+        # tolerance is fitted again, and the time says so)
+        mp = mass_properties(_fitted(model, tol, fitted), tol, solid=solid, refit=True)
         e = relative_errors(mp.total, ref, diag)
         rows.append({"method": "solidray", "setting": f"tolerance {tol:g}", "seconds": mp.seconds,
                      **{k: e[k] for k in ("volume", "center_of_mass", "inertia")},
