@@ -1410,24 +1410,22 @@ def _singular_corrections(ra, rb, T, sig, nc, faces, w, rect, n_parent, gx, gw, 
                 # curvature across the line pinned, _across_pinned), so that the rules
                 # see it
                 # (or where every face its rays cross is a plane: T0 is then linear)
-                g1, g2 = cB[0, 1] - cA[0, 1], cB[0, 2] - cA[0, 2]
-                if not ((okA or _planar_side(faces, nc, k, ia if sa == s0 else ib,
-                                             face_planar)
-                         or _across_pinned(x, y, inA, g1, g2, pivot_min))
-                        and (okB or _planar_side(faces, nc, k, ib if sa == s0 else ia,
+                flatA = not okA and _planar_side(faces, nc, k, ia if sa == s0 else ib,
                                                  face_planar)
-                             or _across_pinned(x, y, inB, g1, g2, pivot_min))):
+                flatB = not okB and _planar_side(faces, nc, k, ib if sa == s0 else ia,
+                                                 face_planar)
+                g1, g2 = cB[0, 1] - cA[0, 1], cB[0, 2] - cA[0, 2]
+                if not ((okA or flatA or _across_pinned(x, y, inA, g1, g2, pivot_min))
+                        and (okB or flatB or _across_pinned(x, y, inB, g1, g2, pivot_min))):
                     continue
-            # A side that crosses planes only has T0 exactly linear: its plane is exact, and
-            # the other side's quadratic still bends the line (a plate's face beside a
-            # hole's wall, its rays too few for a quadratic of their own)
-            if kink_conic and okA != okB:
-                if not okA and _planar_side(faces, nc, k, ia if sa == s0 else ib, face_planar):
+                # A side that crosses planes only has T0 exactly linear: its plane is
+                # exact, and the other side's quadratic still bends the line (a plate's
+                # face beside a hole's wall, its rays too few for a quadratic of their own)
+                if flatA and okB:
                     pA[:] = 0.0
                     pA[:3] = cA[0]
                     okA = True
-                elif not okB and _planar_side(faces, nc, k, ib if sa == s0 else ia,
-                                              face_planar):
+                elif flatB and okA:
                     pB[:] = 0.0
                     pB[:3] = cB[0]
                     okB = True
@@ -2145,17 +2143,17 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     # Round 0: base cells
     I, J = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     frontier = evaluate(np.zeros(nx * ny, np.int64), I.ravel(), J.ravel())
-    # Is the fit close enough for the tolerance?  (Measured against the base cells'
-    # volume and inertia, as the budget below; an empty solid is refused there)
-    if refit is not None:
-        Qb = Q_l.rows.sum(axis=0)
-        if Qb[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * float(
-                np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo):
-            r_fit = _budget_ratio(Qb, np.abs(np.asarray(refit[0], float)), frame,
-                                  _moment_scales(Qb, frame, volume_only), tolerance,
-                                  volume_only)
-            if r_fit > refit[1]:
-                raise _FitTooCoarse(r_fit, counts["rays"])
+    # The base cells' moments: what the tolerance is measured against (the edge probes
+    # below add no cell)
+    Q0 = Q_l.rows.sum(axis=0)
+    box_volume = float(np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo)
+    has_volume = Q0[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * box_volume
+    scale = _moment_scales(Q0, frame, volume_only)
+    # Is the fit close enough for the tolerance?  (An empty solid is refused below)
+    if refit is not None and has_volume:
+        r_fit = _budget_ratio(Q0, np.abs(refit[0]), frame, scale, tolerance, volume_only)
+        if r_fit > refit[1]:
+            raise _FitTooCoarse(r_fit, counts["rays"])
     # Edge probes, cast once (an inconsistent one is left out: it says nothing)
     edge_pr = None
     if probes is not None and len(probes[0]):
@@ -2168,14 +2166,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         gj = np.clip(np.floor((pb - frame.lo[1]) / span[1] * ny * fine), 0, ny * fine - 1)
         edge_pr = (_morton(gi[good].astype(np.int64), gj[good].astype(np.int64)),
                    np.asarray(pres.sig)[good], np.asarray(pres.T)[good])
-    Q0 = Q_l.rows.sum(axis=0)
-    box_volume = float(np.prod(frame.hi - frame.lo)) * (frame.t_hi - frame.t_lo)
-    if not Q0[0] > tolerances.MASSPROPS_MIN_VOLUME_REL * box_volume:
+    if not has_volume:
         raise EmptySolidError(
             f"its first {counts['rays']} rays find no volume inside it (volume "
             f"{Q0[0]:.3g}, of a {box_volume:.3g} box): coincident faces, a sheet, or a "
             f"solid too thin for them, whose mass properties are not defined")
-    scale = _moment_scales(Q0, frame, volume_only)
 
     # The corners-and-centre rule on a cell: weights 1/12 of its area at each corner and
     # 2/3 at its centre, exact to degree 3 (the Gauss rule's middle node is the centre)
@@ -3491,9 +3486,10 @@ def _refit_part(part, fit_rel, ratio):
               fit_rel * tolerances.MASSPROPS_REFIT_TARGET / ratio)
     if not new < fit_rel or getattr(sm, "_occt_solids", None) is None:
         return None, None, []
+    # (a one-solid model, already at this solid's own scale; its fit's warnings are all
+    # about this solid)
     again = sm.refit(0, new)
-    # (a one-solid fit's warnings are all about this solid's fit)
-    return _part_of(again.solid_model(0), label), new, list(again.warnings)
+    return _part_of(again, label), new, list(again.warnings)
 
 
 def _coarse_fit_note(fit_rel) -> str:

@@ -1924,7 +1924,7 @@ def test_a_thin_tube_is_fitted_again_closely_enough(tmp_path):
     alone took 1.3x the volume's and 5.8x the inertia's tolerance at 1e-5, and 0.58 of the
     inertia's at 1e-4, which stopped at the 1M-ray budget, not converged; it is now fitted
     again until the term is about MASSPROPS_REFIT_TARGET of the tolerance (and converges
-    at 1e-4 in 785k rays: ``python bench/sweep.py long_tube``; here a smaller budget)."""
+    at 1e-4 in 786k rays: ``python bench/sweep.py long_tube``; here a smaller budget)."""
     import cadquery as cq
     tmp = tmp_path / "thin_tube.step"
     cq.exporters.export(cq.Workplane("XZ").circle(25.4).circle(23.749).extrude(635), str(tmp))
