@@ -122,7 +122,7 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -630,6 +630,38 @@ def _cell_sums(a, b, T, w, r, bound):
             out[c, 7] += (x * y * t0) * wi
             out[c, 8] += (x * t1) * wi
             out[c, 9] += (y * t1) * wi
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _cell_bound_sums(a, b, bounds, bad, dbad, w, r):
+    """(n / r, 4, 10) float: per cell of ``r`` consecutive rays, :func:`_cell_sums` (with
+    ``bound``) of each ray's three error integrands ``bounds`` (n, 3, 3), then of ``dbad``
+    (3,) on the inconsistent rays ``bad`` (n,) bool (0 on the others): one pass, the same
+    sums in the same order."""
+    k = a.shape[0] // r
+    out = np.zeros((k, 4, 10))
+    for c in range(k):
+        for i in range(c * r, (c + 1) * r):
+            x = abs(a[i])
+            y = abs(b[i])
+            wi = w[i]
+            f = 1.0 if bad[i] else 0.0
+            for j in range(4):
+                if j < 3:
+                    t0, t1, t2 = bounds[i, j, 0], bounds[i, j, 1], bounds[i, j, 2]
+                else:
+                    t0, t1, t2 = dbad[0] * f, dbad[1] * f, dbad[2] * f
+                out[c, j, 0] += t0 * wi
+                out[c, j, 1] += (x * t0) * wi
+                out[c, j, 2] += (y * t0) * wi
+                out[c, j, 3] += t1 * wi
+                out[c, j, 4] += (x * x * t0) * wi
+                out[c, j, 5] += (y * y * t0) * wi
+                out[c, j, 6] += t2 * wi
+                out[c, j, 7] += (x * y * t0) * wi
+                out[c, j, 8] += (x * t1) * wi
+                out[c, j, 9] += (y * t1) * wi
     return out
 
 
@@ -2012,8 +2044,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         kink side that crosses planes only is modelled even where its rays cannot pin its
         curvature (T0 is linear there).
     threads : int, optional
-        Threads for the cells' kink and fold corrections (None: one); the result does
-        not depend on it.
+        Threads for the cells' kink and fold corrections (None: one; with more, they also
+        run beside the search for hidden structure); the result does not depend on it.
     refit : ((10,) float, float), optional
         The fit term's moment bounds and the most of the tolerance it may take: past it,
         :class:`_FitTooCoarse` is raised once the base cells give the volume and inertia
@@ -2111,13 +2143,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         _check_consistent(counts)
         Q = _cell_sums(a, b, np.ascontiguousarray(res.T), w, n * n, False)
         # Error integrands: 3 chip/Newton terms, then the inconsistent-ray term
-        B = np.empty((k, 4, 10))
-        for j in range(3):
-            B[:, j] = _cell_sums(a, b, np.ascontiguousarray(res.bounds[:, j]), w, n * n, True)
-        Dbad = np.empty((a.shape[0], 3))
-        Dbad[:] = [chord, chord * tmax, chord * tmax * tmax]
-        Dbad *= res.bad[:, None]
-        B[:, 3] = _cell_sums(a, b, Dbad, w, n * n, True)
+        B = _cell_bound_sums(a, b, np.ascontiguousarray(res.bounds),
+                             np.ascontiguousarray(res.bad, dtype=np.bool_),
+                             np.array([chord, chord * tmax, chord * tmax * tmax]), w, n * n)
         sig = res.sig.reshape(k, n * n)
         uni = np.all(sig == sig[:, :1], axis=1) & np.all(csig == sig[:, :1], axis=1)
         start = len(lvl_l)
@@ -2218,6 +2246,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaf_kind = np.zeros(0, np.int64)
     leaf_phid = np.zeros(0, bool)
     leaf_pdT = np.zeros((0, 3))
+    leaf_nw = np.zeros((0, 10))
     rounds = 0
     converged = False
     deepest = 0
@@ -2244,19 +2273,57 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # asymptotically (MASSPROPS_CHILD_ERROR_FACTOR)
         same = uni[frontier] & np.all(uni[kids], axis=1) & np.all(
             sig0[kids] == sig0[frontier][:, None], axis=1)
+        # With threads, the cells' kink and fold models (compiled, GIL-free) run on one of
+        # their own while this one finds the structure that no value ray sees, which does
+        # not depend on them (the same bits either way)
+        modelling = None
+        sel = np.zeros(0, np.int64)
         if use_model[0]:
             sel = np.flatnonzero(~same)
             if sel.size:
-                co, ck, un, model_kind[sel] = _correct(ray_l, sigf_l.rows, Tf_l.rows,
-                                                       frontier[sel], kids[sel], gq, gqw,
-                                                       foot, face_planar=face_planar,
-                                                       threads=threads)
-                counts["singular"] += sel.size
-                counts["kink"] += int((model_kind == 1).sum())
-                counts["fold"] += int((model_kind == 2).sum())
-                Qf = Qf.copy()
-                Qf[sel] += co
-                val[sel] += ck
+                args = (ray_l, sigf_l.rows, Tf_l.rows, frontier[sel], kids[sel], gq, gqw, foot)
+                kw = {"face_planar": face_planar, "threads": threads}
+                if threads is not None and threads > 1:
+                    bg = ThreadPoolExecutor(1)
+                    modelling = bg.submit(_correct, *args, **kw)
+                    bg.shutdown(wait=False)
+                else:
+                    modelling = Future()
+                    modelling.set_result(_correct(*args, **kw))
+        # Child-corner rays that no value ray agrees with (fixed once the children are
+        # cast; a leaf whose rays and corners all agree has none)
+        phid = np.zeros(frontier.shape[0], bool)
+        pdT = np.zeros((frontier.shape[0], 3))
+        ns = np.flatnonzero(~same)
+        if ns.size:
+            phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], ci_l.rows, cj_l.rows,
+                                              sigf_l.rows, csig_l.rows, Tf_l.rows, corners,
+                                              top, kmul)
+        leaf_phid = np.concatenate([leaf_phid, phid])
+        leaf_pdT = np.concatenate([leaf_pdT, pdT])
+        leaf_cell = np.concatenate([leaf_cell, frontier])
+        leaf_kids = np.concatenate([leaf_kids, kids])
+        # Structure that no value ray sees, charged (the boundary part is recomputed every
+        # round: neighbours' finer corner rays appear)
+        lv = lvl_l.rows[leaf_cell]
+        can = lv + 2 <= max_level
+        edge_h = None if edge_pr is None else _edge_probe_hidden(
+            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, Tf_l.rows, top,
+            edge_pr)
+        hidden, charge = _hidden_structure(
+            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
+            Tf_l.rows, corners, top, kmul, frame, span, nx, ny, hidden_share,
+            probe=(leaf_phid, leaf_pdT), edge=edge_h)
+        # the Newton term of the rays in use, per leaf (its children's)
+        leaf_nw = np.concatenate([leaf_nw, Ball[kids, 2].sum(axis=1)])
+        if modelling is not None:
+            co, ck, un, model_kind[sel] = modelling.result()
+            counts["singular"] += sel.size
+            counts["kink"] += int((model_kind == 1).sum())
+            counts["fold"] += int((model_kind == 2).sum())
+            Qf = Qf.copy()
+            Qf[sel] += co
+            val[sel] += ck
         err = child_factor * np.abs(Qf - val)
         unc_f = np.zeros_like(err)
         bare = np.zeros(frontier.shape[0], bool)  # several groups, no kink or fold model
@@ -2292,19 +2359,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # the volume's tolerance: a coarse tolerance does not need them)
         big = could_matter(L)
         force = (~same & (L + 1 < struct_level) & big) | (bare & (L + 1 < bare_level) & big)
-        # Child-corner rays that no value ray agrees with (fixed once the children are
-        # cast; a leaf whose rays and corners all agree has none)
-        phid = np.zeros(frontier.shape[0], bool)
-        pdT = np.zeros((frontier.shape[0], 3))
-        ns = np.flatnonzero(~same)
-        if ns.size:
-            phid[ns], pdT[ns] = _probe_hidden(kids[ns], L[ns], ci_l.rows, cj_l.rows,
-                                              sigf_l.rows, csig_l.rows, Tf_l.rows, corners,
-                                              top, kmul)
-        leaf_phid = np.concatenate([leaf_phid, phid])
-        leaf_pdT = np.concatenate([leaf_pdT, pdT])
-        leaf_cell = np.concatenate([leaf_cell, frontier])
-        leaf_kids = np.concatenate([leaf_kids, kids])
         leaf_err = np.concatenate([leaf_err, err])
         leaf_val = np.concatenate([leaf_val, val])
         leaf_force = np.concatenate([leaf_force, force])
@@ -2312,25 +2366,13 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_unc = np.concatenate([leaf_unc, unc_f])
         leaf_same = np.concatenate([leaf_same, same])
         leaf_kind = np.concatenate([leaf_kind, model_kind])
-        # Structure that no value ray sees, charged (the boundary part is recomputed every
-        # round: neighbours' finer corner rays appear)
-        lv = lvl_l.rows[leaf_cell]
-        can = lv + 2 <= max_level
-        edge_h = None if edge_pr is None else _edge_probe_hidden(
-            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, Tf_l.rows, top,
-            edge_pr)
-        hidden, charge = _hidden_structure(
-            leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
-            Tf_l.rows, corners, top, kmul, frame, span, nx, ny, hidden_share,
-            probe=(leaf_phid, leaf_pdT), edge=edge_h)
         leaf_err_all = leaf_err + charge
         # Scaled errors and the greedy choice
         s = (leaf_err_all / scale).max(axis=1)
         total = s.sum()
         # The stopping test is on the propagated estimates (what is reported): the
         # quadrature and inconsistent-ray terms plus the Newton term of the rays in use
-        leaf_newton = Ball[leaf_kids, 2].sum(axis=(0, 1))
-        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_newton,
+        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_nw.sum(axis=0),
                             frame, scale, tolerance, volume_only)
         if progress is not None:
             progress(counts["rays"], r_q / q_share)
@@ -2379,7 +2421,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
         leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
         leaf_kind = leaf_kind[keep]
-        leaf_phid, leaf_pdT = leaf_phid[keep], leaf_pdT[keep]
+        leaf_phid, leaf_pdT, leaf_nw = leaf_phid[keep], leaf_pdT[keep], leaf_nw[keep]
     Ball = B_l.rows
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
@@ -2748,9 +2790,14 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
         want = vals0[idx]
         ranges = []
         for major, minor, is_i in ((gi, gj, True), (gj, gi, False)):
-            kk = major * kmul + minor
-            o = np.argsort(kk, kind="stable")
-            ks, ss = kk[o], sg[o]
+            if is_i:
+                # (the store's own order: its keys are gi * kmul + gj, sorted)
+                o = np.arange(keys.shape[0])
+                ks, ss = keys, sg
+            else:
+                kk = major * kmul + minor
+                o = np.argsort(kk, kind="stable")
+                ks, ss = kk[o], sg[o]
             chg = np.concatenate([[0], np.cumsum(ss[1:] != ss[:-1])])
             edges = ((i0, j0, j1), (i1, j0, j1)) if is_i else ((j0, i0, i1), (j1, i0, i1))
             for fix, lo, hi in edges:
