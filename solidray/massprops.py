@@ -28,7 +28,14 @@ Gauss-Legendre rule with ``GAUSS_POINTS`` squared rays.  A cell is tested by eva
 its four children: the children's sum is the value used, and ``|Q_cell - sum
 Q_children|`` (the parent rule's error) times ``MASSPROPS_CHILD_ERROR_FACTOR`` (what the
 children's error is of it, at worst, asymptotically) is its estimate, plus a bound for
-any inconsistent ray in it.
+any inconsistent ray in it.  A new child whose own rays and corners all see one
+structure, and that is at least ``2**-MASSPROPS_LAZY_LEVELS`` of the plane fine, is not
+tested at once: it is a *lazy* leaf, valued by its own rule and charged
+``MASSPROPS_LAZY_ERROR_FACTOR`` times that rule's difference from its corners-and-centre
+rule (degree 3, so the difference measures the lower degree's error); it is tested (its
+children cast) when the greedy refinement picks it, or when a ray on its boundary sees
+another structure.  Most of a quadtree's leaves lie beside a line of structure and see
+none of it: they no longer cast children to confirm it (20-45% fewer rays on models/).
 
 *Kink and fold models* (:func:`_singular_corrections`).  A cell whose rays fall in two
 structure groups (signatures: the faces crossed, in order, and how) is split into a
@@ -1871,6 +1878,9 @@ class QuadratureResult:
         Per leaf: 0 no singular model, 1 a kink model, 2 a fold model.
     leaf_hidden : (k,) bool
         Per leaf: charged for structure its value rays do not see.
+    leaf_lazy : (k,) bool
+        Per leaf: valued by its own rule, its children not cast
+        (``tolerances.MASSPROPS_LAZY_LEVELS``).
     """
 
     moments: np.ndarray
@@ -1891,6 +1901,7 @@ class QuadratureResult:
     parts: dict = None
     leaf_model: np.ndarray = None
     leaf_hidden: np.ndarray = None
+    leaf_lazy: np.ndarray = None
 
 
 def _gauss(n):
@@ -1911,6 +1922,8 @@ def _hidden_share(gx):
     the first share is the wider of those (3 points: ``(1 - 0.8873 + 0.1127) / 2 = 0.113``
     of the leaf); a finer neighbour's ray can sit on the boundary beside any gap, so the
     second is the widest gap, which lies within a child (``(0.5 - 0.1127) / 2 = 0.194``).
+    A lazy leaf (valued by its own rule, its children not cast) has its own Gauss points
+    for value rays: the third share is their widest gap (``0.5 - 0.1127 = 0.387``).
     (A non-convex hidden structure, such as a thin curved slot between the rays, can
     exceed them.)
 
@@ -1927,7 +1940,8 @@ def _hidden_share(gx):
     gaps = np.diff(np.concatenate([[0.0], rows, [1.0]]))
     edge = g.min() / 2.0
     between = (1.0 - g.max() + g.min()) / 2.0
-    return float(max(edge, between)), float(gaps.max())
+    own = np.diff(np.concatenate([[0.0], np.sort(g), [1.0]]))
+    return float(max(edge, between)), float(gaps.max()), float(own.max())
 
 
 #: Most cells a store reserves up front (about 0.2 GB of address space over all stores).
@@ -2246,7 +2260,10 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     leaf_kind = np.zeros(0, np.int64)
     leaf_phid = np.zeros(0, bool)
     leaf_pdT = np.zeros((0, 3))
-    leaf_nw = np.zeros((0, 10))
+    leaf_B = np.zeros((0, 4, 10))   # the error integrands of the value's rays
+    leaf_lazy = np.zeros(0, bool)   # valued by its own rule (its children not cast)
+    lazy_factor = tolerances.MASSPROPS_LAZY_ERROR_FACTOR
+    lazy_level = tolerances.MASSPROPS_LAZY_LEVELS - int(round(math.log2(max(nx, ny))))
     rounds = 0
     converged = False
     deepest = 0
@@ -2260,7 +2277,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         kI = (2 * CI[:, None] + np.array([0, 0, 1, 1])[None]).ravel()
         kJ = (2 * CJ[:, None] + np.array([0, 1, 0, 1])[None]).ravel()
         kids = evaluate(kl, kI, kJ).reshape(-1, 4)
-        deepest = max(deepest, int(L.max()) + 1)
+        if L.size:
+            deepest = max(deepest, int(L.max()) + 1)
         Qall = Q_l.rows
         Ball = B_l.rows
         uni = uni_l.rows
@@ -2303,6 +2321,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         leaf_pdT = np.concatenate([leaf_pdT, pdT])
         leaf_cell = np.concatenate([leaf_cell, frontier])
         leaf_kids = np.concatenate([leaf_kids, kids])
+        leaf_lazy = np.concatenate([leaf_lazy, np.zeros(frontier.shape[0], bool)])
         # Structure that no value ray sees, charged (the boundary part is recomputed every
         # round: neighbours' finer corner rays appear)
         lv = lvl_l.rows[leaf_cell]
@@ -2313,9 +2332,9 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         hidden, charge = _hidden_structure(
             leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, csig_l.rows,
             Tf_l.rows, corners, top, kmul, frame, span, nx, ny, hidden_share,
-            probe=(leaf_phid, leaf_pdT), edge=edge_h)
-        # the Newton term of the rays in use, per leaf (its children's)
-        leaf_nw = np.concatenate([leaf_nw, Ball[kids, 2].sum(axis=1)])
+            probe=(leaf_phid, leaf_pdT), edge=edge_h, own=leaf_lazy)
+        # the error integrands of the rays in use, per leaf (its children's)
+        leaf_B = np.concatenate([leaf_B, Ball[kids].sum(axis=1)])
         if modelling is not None:
             co, ck, un, model_kind[sel] = modelling.result()
             counts["singular"] += sel.size
@@ -2372,7 +2391,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         total = s.sum()
         # The stopping test is on the propagated estimates (what is reported): the
         # quadrature and inconsistent-ray terms plus the Newton term of the rays in use
-        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_nw.sum(axis=0),
+        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_B[:, 2].sum(axis=0),
                             frame, scale, tolerance, volume_only)
         if progress is not None:
             progress(counts["rays"], r_q / q_share)
@@ -2415,28 +2434,58 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             keep_c = cand[np.lexsort((leaf_cell[cand], -pri))[:allowed]]
             split[:] = False
             split[keep_c] = True
-        frontier = leaf_kids[split].ravel()
+        # A split leaf's children are tested next (their own children cast); a lazy leaf
+        # split is itself tested
+        new = leaf_kids[split & ~leaf_lazy].ravel()
+        frontier = np.concatenate([new, leaf_cell[split & leaf_lazy]])
         keep = ~split
         leaf_cell, leaf_kids = leaf_cell[keep], leaf_kids[keep]
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
         leaf_sd, leaf_same, leaf_unc = leaf_sd[keep], leaf_same[keep], leaf_unc[keep]
         leaf_kind = leaf_kind[keep]
-        leaf_phid, leaf_pdT, leaf_nw = leaf_phid[keep], leaf_pdT[keep], leaf_nw[keep]
+        leaf_phid, leaf_pdT, leaf_B = leaf_phid[keep], leaf_pdT[keep], leaf_B[keep]
+        leaf_lazy = leaf_lazy[keep]
+        # Lazy leaves: a new child whose own rays and corners all see one structure, at
+        # least 2**-LAZY_LEVELS of the plane fine, is valued by its own 3 x 3 rule, its
+        # error the difference from its corners-and-centre rule (the lower degree's error,
+        # above the 3 x 3 rule's where the chord is smooth); its children are cast only
+        # if that matters (a split), or if a ray on its boundary sees another structure
+        if mid >= 0 and new.size:
+            lz = new[uni_l.rows[new] & (sig_l.rows[new] != -1) & (lvl_l.rows[new] >= lazy_level)]
+            if lz.size:
+                frontier = frontier[~np.isin(frontier, lz)]
+                cc = corner_rule(lz)
+                Ql, Bl = Q_l.rows[lz], B_l.rows[lz]
+                nz = lz.shape[0]
+                leaf_cell = np.concatenate([leaf_cell, lz])
+                leaf_kids = np.concatenate([leaf_kids, np.repeat(lz[:, None], 4, axis=1)])
+                leaf_err = np.concatenate([leaf_err, lazy_factor * np.abs(Ql - cc) + Bl[:, 3]])
+                leaf_val = np.concatenate([leaf_val, Ql])
+                leaf_force = np.concatenate([leaf_force, np.zeros(nz, bool)])
+                leaf_sd = np.concatenate([leaf_sd, Ql - cc])
+                leaf_same = np.concatenate([leaf_same, np.ones(nz, bool)])
+                leaf_unc = np.concatenate([leaf_unc, np.zeros((nz, 10))])
+                leaf_kind = np.concatenate([leaf_kind, np.zeros(nz, np.int64)])
+                leaf_phid = np.concatenate([leaf_phid, np.zeros(nz, bool)])
+                leaf_pdT = np.concatenate([leaf_pdT, np.zeros((nz, 3))])
+                leaf_B = np.concatenate([leaf_B, Bl])
+                leaf_lazy = np.concatenate([leaf_lazy, np.ones(nz, bool)])
     Ball = B_l.rows
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
     parts = {"charge": (charge.sum(axis=0) if charge.shape[0] == leaf_err.shape[0]
                         else np.zeros(10)),
              "model": leaf_unc.sum(axis=0),
-             "difference": child_factor * np.abs(leaf_sd).sum(axis=0)}
+             "difference": (np.where(leaf_lazy, lazy_factor, child_factor)[:, None]
+                            * np.abs(leaf_sd)).sum(axis=0)}
     order = np.argsort(leaf_cell, kind="stable")  # fixed reduction order
     moments = leaf_val[order].sum(axis=0)
     errors = {
-        "quadrature": leaf_err[order].sum(axis=0) - Ball[leaf_kids[order], 3].sum(axis=(0, 1)),
-        "fixed_point": Ball[leaf_kids[order], 0].sum(axis=(0, 1)),
-        "result_size": Ball[leaf_kids[order], 1].sum(axis=(0, 1)),
-        "newton": Ball[leaf_kids[order], 2].sum(axis=(0, 1)),
-        "inconsistent": Ball[leaf_kids[order], 3].sum(axis=(0, 1)),
+        "quadrature": leaf_err[order].sum(axis=0) - leaf_B[order, 3].sum(axis=0),
+        "fixed_point": leaf_B[order, 0].sum(axis=0),
+        "result_size": leaf_B[order, 1].sum(axis=0),
+        "newton": leaf_B[order, 2].sum(axis=0),
+        "inconsistent": leaf_B[order, 3].sum(axis=0),
     }
     errors["quadrature"] = np.maximum(errors["quadrature"], 0.0)
     lc = leaf_cell[order]
@@ -2448,7 +2497,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                             (counts["singular"], counts["kink"], counts["fold"],
                              counts["hidden"]), parts, leaf_kind[order],
                             (hidden[order] if hidden.shape[0] == order.shape[0]
-                             else np.zeros(order.shape[0], bool)))
+                             else np.zeros(order.shape[0], bool)), leaf_lazy[order])
 
 
 def _corner_keys(lvl, ci, cj, top, kmul):
@@ -2717,7 +2766,7 @@ def _edge_probe_hidden(cells, kids, lvl, ci, cj, sigf, Tf, top, probes):
 
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
-                      kmul, frame, span, nx, ny, share, probe, edge=None):
+                      kmul, frame, span, nx, ny, share, probe, edge=None, own=None):
     """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
@@ -2746,14 +2795,17 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
         The finest grid's level and the key multiplier (key = gi * kmul + gj).
     frame, span, nx, ny
         The plane and its base grid.
-    share : (2,) float
+    share : (3,) float
         Shares of a leaf's area charged when a child's corner ray, or only a boundary ray,
-        sees the structure (:func:`_hidden_share`).
+        sees the structure, and a boundary ray of a lazy leaf (:func:`_hidden_share`).
     probe : ((m,) bool, (m, 3) float)
         :func:`_probe_hidden` of these leaves (kept from when each leaf was made).
     edge : ((m,) bool, (m, 3) float), optional
         :func:`_edge_probe_hidden` of these leaves: an edge probe inside the leaf, charged
         the widest gap's share like a boundary ray (it can lie anywhere in the leaf).
+    own : (m,) bool, optional
+        Lazy leaves: their value rays are their own (``kids`` repeats the leaf), so a
+        boundary or edge probe is charged the wider gap of those.
 
     Returns
     -------
@@ -2774,6 +2826,7 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
     bmax = np.maximum(np.abs(b0), np.abs(b0 + hb))
     hidden, dT = probe[0].copy(), probe[1].copy()
     frac[hidden] = share[0]
+    wide = np.full(m, share[1]) if own is None else np.where(own, share[2], share[1])
     # boundary rays of value-uniform leaves
     vals0 = sigf[kids[:, 0], 0]
     allv = sigf[kids].reshape(m, -1)
@@ -2824,11 +2877,11 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
                                                          - vT).min(axis=0))
             dT[leaf] = worst
             hidden[leaf] = True
-            frac[leaf] = share[1]
+            frac[leaf] = wide[leaf]
     if edge is not None and edge[0].any():
         eh = edge[0]
         dT[eh] = np.maximum(dT[eh], edge[1][eh])
-        frac[eh] = np.maximum(frac[eh], share[1])
+        frac[eh] = np.maximum(frac[eh], wide[eh])
         hidden = hidden | eh
     if hidden.any():
         area = ha * hb * frac

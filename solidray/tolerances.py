@@ -297,6 +297,20 @@ MASSPROPS_QUADRATURE_FLOOR = 0.25
 #: the actual errors with this factor.
 MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
+#: A lazy leaf (massprops.integrate_rays): a new child cell whose own 3 x 3 rays and four
+#: corners all see one structure is valued by its own rule, without casting its children,
+#: once it is 2**-MASSPROPS_LAZY_LEVELS of the plane or finer (coarser ones are tested as
+#: every other cell: their children cast).  Its error is charged as this factor times the
+#: difference between its 3 x 3 rule (degree 5) and its corners-and-centre rule (degree 3),
+#: which measures the lower degree's error, above the 3 x 3 rule's where the chord is
+#: smooth; a lazy leaf whose charge matters is tested like any other (its children cast),
+#: as is one that a ray on its boundary sees another structure in.  Measured on the
+#: uniform leaves of filleted_bracket, vase, tiny_part and cylinder at 1e-6 (their
+#: children's sums as the truth): summed over the leaves that stay lazy, the actual error
+#: of the own rule is 100-200x below this charge.
+MASSPROPS_LAZY_ERROR_FACTOR = 1.0
+MASSPROPS_LAZY_LEVELS = 6
+
 #: ...and for a cell that holds a step (two structure groups whose chords do not meet: a
 #: wall along the rays, which massprops.choose_direction turns away from where it is much
 #: of a solid's surface, but a small one, or one along a direction given, remains): the

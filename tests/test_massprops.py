@@ -1512,9 +1512,38 @@ def test_cli_bad_files(commands, bad, capsys):
 def test_hidden_share_from_the_gauss_rule():
     from solidray.massprops import _gauss, _hidden_share
     x = 0.5 - math.sqrt(0.15)                  # 3-point Gauss-Legendre on [0, 1]: 0.1127
-    corner, boundary = _hidden_share(_gauss(3)[0])
+    corner, boundary, own = _hidden_share(_gauss(3)[0])
     assert corner == pytest.approx(x)          # the gap between the children: (1 - (1-x) + x) / 2
     assert boundary == pytest.approx((0.5 - x) / 2)     # the widest gap, within a child
+    assert own == pytest.approx(0.5 - x)       # a lazy leaf's own rows: the widest gap
+
+
+def test_lazy_leaves_take_fewer_rays_within_their_estimates(monkeypatch):
+    """A new child whose own rays and corners all see one structure is valued by its own
+    rule, its children cast only where that matters (a lazy leaf, charged its 3 x 3
+    rule's difference from its corners-and-centre rule).  On the translated Hermite torus
+    (the divergence theorem as the reference) every estimate still bounds its error, with
+    fewer rays than with every leaf tested (lazy leaves off: LAZY_LEVELS past the deepest
+    level)."""
+    P = torus(2.0, 0.75, 12, 8) + np.array([10.0, -4.0, 2.5])
+    V, c, I = central(*divergence_moments(P))
+    from solidray.massprops import _quadrature
+    _, _, q = _quadrature(P, 1e-5)
+    assert q.leaf_lazy.any() and not q.leaf_lazy.all()
+    assert np.all(q.leaf_uniform[q.leaf_lazy])
+    runs = {}
+    for lazy in (True, False):
+        if not lazy:
+            monkeypatch.setattr(tolerances, "MASSPROPS_LAZY_LEVELS", 99)
+        p = mass_properties(P, 1e-5).total
+        err = {"volume": abs(p.volume - V),
+               "center_of_mass": float(np.linalg.norm(p.center_of_mass - c)),
+               "inertia": float(np.linalg.norm(p.inertia - I))}
+        for k in err:
+            assert err[k] <= p.error_estimate[k], (lazy, k, err[k], p.error_estimate[k])
+        assert p.converged
+        runs[lazy] = p.rays
+    assert runs[True] < 0.9 * runs[False], runs   # 118k against 143k
 
 
 def test_hidden_share_holds_the_widest_value_free_triangle():
@@ -1525,7 +1554,7 @@ def test_hidden_share_holds_the_widest_value_free_triangle():
     a leaf corner towards the opposite one covers 0.096)."""
     from solidray.massprops import _gauss, _hidden_share
     gx = _gauss(3)[0]
-    corner, _ = _hidden_share(gx)
+    corner = _hidden_share(gx)[0]
     rows = np.sort(np.concatenate([gx / 2, (1 + gx) / 2]))
     V = np.array([(x, y) for x in rows for y in rows])
     s = (np.arange(96) + 0.5) / 96
