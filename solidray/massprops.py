@@ -33,9 +33,11 @@ structure, and that is at least ``2**-MASSPROPS_LAZY_LEVELS`` of the plane fine,
 tested at once: it is a *lazy* leaf, valued by its own rule and charged
 ``MASSPROPS_LAZY_ERROR_FACTOR`` times that rule's difference from its corners-and-centre
 rule (degree 3, so the difference measures the lower degree's error); it is tested (its
-children cast) when the greedy refinement picks it, or when a ray on its boundary sees
-another structure.  Most of a quadtree's leaves lie beside a line of structure and see
-none of it: they no longer cast children to confirm it (20-45% fewer rays on models/).
+children cast) when the greedy refinement picks it.  A ray on its boundary that sees
+another structure charges it as any leaf is charged (the share of its own rows' widest
+gap), and while coarser than ``2**-MASSPROPS_UNMODELLED_LEVELS`` of the plane forces the
+test.  Most of a quadtree's leaves lie beside a line of structure and see none of it:
+they no longer cast children to confirm it (28% fewer rays over models/ at 1e-6).
 
 *Kink and fold models* (:func:`_singular_corrections`).  A cell whose rays fall in two
 structure groups (signatures: the faces crossed, in order, and how) is split into a
@@ -1865,14 +1867,15 @@ class QuadratureResult:
     leaves : tuple
         ``(level, ci, cj, nx, ny)`` of the leaves ((k,) int each, then the base grid).
     leaf_values, leaf_errors, leaf_signed : (k, 10) float
-        Per leaf: value, estimate, and (corrected) cell-rule minus children's-sum.
+        Per leaf: value, estimate, and (corrected) cell-rule minus children's-sum (a lazy
+        leaf: its corners-and-centre rule minus its own rule, the value).
     leaf_uniform : (k,) bool
         Every ray of the leaf (and its children, corners) crosses the same structure.
     modelled : tuple of int
         (cells tested that were not uniform, kink models, fold models, hidden leaves).
     parts : dict of str -> (10,) float
         The quadrature estimate's parts over the leaves: 'difference' (factor x
-        |cell - children|), 'model' (kink/fold models' uncertainty), 'charge' (hidden
+        |cell - children|, a lazy leaf's factor x |its two rules' difference|), 'model' (kink/fold models' uncertainty), 'charge' (hidden
         structure).
     leaf_model : (k,) int
         Per leaf: 0 no singular model, 1 a kink model, 2 a fold model.
@@ -1911,7 +1914,8 @@ def _gauss(n):
 
 def _hidden_share(gx):
     """Largest shares of a leaf that a region free of its value rays, but holding a probe
-    ray, can cover: (probe at a child's corner, probe anywhere on the leaf's boundary).
+    ray, can cover: (probe at a child's corner, probe anywhere on the leaf's boundary, probe
+    on the boundary of a lazy leaf).
 
     The value rays of a leaf are its four children's Gauss points ``gx`` (in [0, 1] of a
     child), so along each axis of the leaf they lie in rows at ``(k + gx) / 2``, k = 0, 1.
@@ -2073,7 +2077,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
     fixed = np.zeros(10) if fixed_errors is None else np.abs(np.asarray(fixed_errors, float))
     child_factor = tolerances.MASSPROPS_CHILD_ERROR_FACTOR
     gx, gw = _gauss(n)
-    hidden_share = _hidden_share(gx)  # (children's corner probes, boundary probes)
+    hidden_share = _hidden_share(gx)  # (children's corner probes, boundary probes, lazy)
     px = np.repeat(gx, n)
     py = np.tile(gx, n)
     pw = np.repeat(gw, n) * np.tile(gw, n)
@@ -2325,7 +2329,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # Structure that no value ray sees, charged (the boundary part is recomputed every
         # round: neighbours' finer corner rays appear)
         lv = lvl_l.rows[leaf_cell]
-        can = lv + 2 <= max_level
+        # (splitting a tested leaf casts two levels below it, a lazy one's one level)
+        can = lv + np.where(leaf_lazy, 1, 2) <= max_level
         edge_h = None if edge_pr is None else _edge_probe_hidden(
             leaf_cell, leaf_kids, lv, ci_l.rows, cj_l.rows, sigf_l.rows, Tf_l.rows, top,
             edge_pr)
@@ -2402,7 +2407,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # corner poking into a leaf, seen at its tip: session 15's exact-solid hunt, a
         # rotated box whose two such leaves held 2.2e-7 of the volume each on charges of
         # 2.5e-9)
-        hforce = hidden & (lv + 1 < bare_level) & could_matter(lv)
+        # (by its value rays' level: its children's, or a lazy leaf's own)
+        hforce = hidden & (lv + np.where(leaf_lazy, 0, 1) < bare_level) & could_matter(lv)
         force_now = leaf_force | hforce
         split = force_now & can
         if r_q <= q_share and not split.any():
@@ -2421,19 +2427,21 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
             split[pick[can[pick]]] = True
         if not split.any():
             break
-        # ray budget: each split leaf casts its 4 children's 16 grandchildren (plus
-        # corners); past the budget only the largest (forced ones first) are split
-        # and a round at most doubles the rays cast so far (an aggressive round far from
-        # the target spends on leaves a later round would not pick)
-        allowed = min(max_rays - counts["rays"], counts["rays"]) // (4 * 4 * n * n)
-        if allowed <= 0:
-            break
-        if int(split.sum()) > allowed:
+        # ray budget: a split leaf casts at most its 4 children's 16 grandchildren (fewer
+        # where children are lazy; plus corners), a split lazy leaf its 4 children; past
+        # the budget only the largest (forced ones first) are split, and a round at most
+        # doubles the rays cast so far (an aggressive round far from the target spends on
+        # leaves a later round would not pick)
+        allowed = min(max_rays - counts["rays"], counts["rays"])
+        cost = np.where(leaf_lazy, 4, 16) * (n * n)
+        if int(cost[split].sum()) > allowed:
             cand = np.flatnonzero(split)
             pri = np.where(force_now[cand], np.inf, s[cand])
-            keep_c = cand[np.lexsort((leaf_cell[cand], -pri))[:allowed]]
+            oc = cand[np.lexsort((leaf_cell[cand], -pri))]
             split[:] = False
-            split[keep_c] = True
+            split[oc[np.cumsum(cost[oc]) <= allowed]] = True
+            if not split.any():
+                break
         # A split leaf's children are tested next (their own children cast); a lazy leaf
         # split is itself tested
         new = leaf_kids[split & ~leaf_lazy].ravel()
@@ -2449,7 +2457,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # least 2**-LAZY_LEVELS of the plane fine, is valued by its own 3 x 3 rule, its
         # error the difference from its corners-and-centre rule (the lower degree's error,
         # above the 3 x 3 rule's where the chord is smooth); its children are cast only
-        # if that matters (a split), or if a ray on its boundary sees another structure
+        # if that matters (a split; forced while coarse where a ray on its boundary sees
+        # another structure)
         if mid >= 0 and new.size:
             lz = new[uni_l.rows[new] & (sig_l.rows[new] != -1) & (lvl_l.rows[new] >= lazy_level)]
             if lz.size:
@@ -2462,7 +2471,7 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                 leaf_err = np.concatenate([leaf_err, lazy_factor * np.abs(Ql - cc) + Bl[:, 3]])
                 leaf_val = np.concatenate([leaf_val, Ql])
                 leaf_force = np.concatenate([leaf_force, np.zeros(nz, bool)])
-                leaf_sd = np.concatenate([leaf_sd, Ql - cc])
+                leaf_sd = np.concatenate([leaf_sd, cc - Ql])
                 leaf_same = np.concatenate([leaf_same, np.ones(nz, bool)])
                 leaf_unc = np.concatenate([leaf_unc, np.zeros((nz, 10))])
                 leaf_kind = np.concatenate([leaf_kind, np.zeros(nz, np.int64)])
@@ -2470,7 +2479,6 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
                 leaf_pdT = np.concatenate([leaf_pdT, np.zeros((nz, 3))])
                 leaf_B = np.concatenate([leaf_B, Bl])
                 leaf_lazy = np.concatenate([leaf_lazy, np.ones(nz, bool)])
-    Ball = B_l.rows
     leaf_err = leaf_err_all if leaf_err_all.shape[0] == leaf_err.shape[0] else leaf_err
     counts["hidden"] = int(hidden.sum()) if hidden.shape[0] == leaf_err.shape[0] else 0
     parts = {"charge": (charge.sum(axis=0) if charge.shape[0] == leaf_err.shape[0]
@@ -2767,7 +2775,8 @@ def _edge_probe_hidden(cells, kids, lvl, ci, cj, sigf, Tf, top, probes):
 
 def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
                       kmul, frame, span, nx, ny, share, probe, edge=None, own=None):
-    """Leaves whose value rays (their children's Gauss rays) miss a structure that a ray on
+    """Leaves whose value rays (their children's Gauss rays; a lazy leaf's own) miss a
+    structure that a ray on
     the leaf's boundary or at a child's corner sees, and a charge for it.
 
     The quadrature cannot see a feature none of its rays cross, so such a leaf's estimate

@@ -303,8 +303,10 @@ MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 #: every other cell: their children cast).  Its error is charged as this factor times the
 #: difference between its 3 x 3 rule (degree 5) and its corners-and-centre rule (degree 3),
 #: which measures the lower degree's error, above the 3 x 3 rule's where the chord is
-#: smooth; a lazy leaf whose charge matters is tested like any other (its children cast),
-#: as is one that a ray on its boundary sees another structure in.  Measured on the
+#: smooth; a lazy leaf whose charge matters is tested like any other (its children cast);
+#: one that a ray on its boundary sees another structure in is charged for it as any leaf
+#: is (the widest gap between its own rows, 0.387 of it), and tested regardless while its
+#: rays are coarser than MASSPROPS_UNMODELLED_LEVELS.  Measured on the
 #: uniform leaves of filleted_bracket, vase, tiny_part and cylinder at 1e-6 (their
 #: children's sums as the truth): summed over the leaves that stay lazy, the actual error
 #: of the own rule is 100-200x below this charge.
