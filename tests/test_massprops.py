@@ -1582,6 +1582,40 @@ def test_hidden_share_holds_the_widest_value_free_triangle():
     assert widest[(0.0, 0.0)] > gx.min() / 2 + 0.03    # not the edge strip's 0.056
 
 
+def test_lazy_hidden_share_holds_the_widest_value_free_triangle():
+    """A lazy leaf's value rays are its own 3 x 3 Gauss points, and a ray anywhere on its
+    boundary that sees another structure charges it the widest gap between their rows
+    (0.387 of its area).  Every triangle with its corners on the leaf's boundary (one of
+    them at the probe) that holds none of those points is within that share (a convex
+    region the probe can see: the widest found is 0.247; the gap's own strip, a
+    quadrilateral, is 0.387 exactly)."""
+    from solidray.massprops import _gauss, _hidden_share
+    gx = _gauss(3)[0]
+    own = _hidden_share(gx)[2]
+    V = np.array([(x, y) for x in gx for y in gx])
+    s = (np.arange(48) + 0.5) / 48
+    z, o = np.zeros_like(s), np.ones_like(s)
+    B = np.concatenate([np.c_[s, z], np.c_[o, s], np.c_[s, o], np.c_[z, s],
+                        [[0, 0], [1, 0], [1, 1], [0, 1]]])
+    A, C = B[:, None, :], B[None, :, :]
+
+    def cross(p, q, r):
+        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    widest = 0.0
+    for p in B[::3]:
+        area = 0.5 * np.abs(cross(p, A, C))
+        free = np.ones(area.shape, bool)
+        for v in V:
+            d1, d2, d3 = cross(p, A, v), cross(A, C, v), cross(C, p, v)
+            free &= ~(((d1 >= 0) & (d2 >= 0) & (d3 >= 0))
+                      | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0)))
+        widest = max(widest, float(np.where(free, area, 0.0).max()))
+    assert widest <= own
+    assert widest > _hidden_share(gx)[1]     # wider than a tested leaf's 0.194
+
+
 def test_repair_config_only_below_full_depth():
     from solidray.kernel import KernelConfig
     from solidray.massprops import kernel_config, repair_config
