@@ -1546,6 +1546,32 @@ def test_lazy_leaves_take_fewer_rays_within_their_estimates(monkeypatch):
     assert runs[True] < 0.9 * runs[False], runs   # 118k against 143k
 
 
+def _boundary_points(per_side):
+    """(4 per_side + 4, 2): points along the unit cell's boundary, and its corners."""
+    s = (np.arange(per_side) + 0.5) / per_side
+    z, o = np.zeros_like(s), np.ones_like(s)
+    return np.concatenate([np.c_[s, z], np.c_[o, s], np.c_[s, o], np.c_[z, s],
+                           [[0, 0], [1, 0], [1, 1], [0, 1]]])
+
+
+def _widest_free_triangle(p, B, V):
+    """The largest area of a triangle with its apex at ``p`` (2,) and its other corners
+    among the boundary points ``B`` (k, 2) that holds none of the points ``V`` (m, 2)."""
+    A, C = B[:, None, :], B[None, :, :]
+
+    def cross(p, q, r):
+        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    area = 0.5 * np.abs(cross(p, A, C))
+    free = np.ones(area.shape, bool)
+    for v in V:
+        d1, d2, d3 = cross(p, A, v), cross(A, C, v), cross(C, p, v)
+        free &= ~(((d1 >= 0) & (d2 >= 0) & (d3 >= 0))
+                  | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0)))
+    return float(np.where(free, area, 0.0).max())
+
+
 def test_hidden_share_holds_the_widest_value_free_triangle():
     """The share charged for a structure that only a child's corner ray sees is at least
     the area of every triangle with its apex at that probe and its other corners on the
@@ -1557,27 +1583,9 @@ def test_hidden_share_holds_the_widest_value_free_triangle():
     corner = _hidden_share(gx)[0]
     rows = np.sort(np.concatenate([gx / 2, (1 + gx) / 2]))
     V = np.array([(x, y) for x in rows for y in rows])
-    s = (np.arange(96) + 0.5) / 96
-    z, o = np.zeros_like(s), np.ones_like(s)
-    B = np.concatenate([np.c_[s, z], np.c_[o, s], np.c_[s, o], np.c_[z, s],
-                        [[0, 0], [1, 0], [1, 1], [0, 1]]])
-    A, C = B[:, None, :], B[None, :, :]
-
-    def cross(p, q, r):
-        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
-
-    widest = {}
-    for px in (0.0, 0.5, 1.0):
-        for py in (0.0, 0.5, 1.0):
-            p = np.array([px, py])
-            area = 0.5 * np.abs(cross(p, A, C))
-            free = np.ones(area.shape, bool)
-            for v in V:
-                d1, d2, d3 = cross(p, A, v), cross(A, C, v), cross(C, p, v)
-                free &= ~(((d1 >= 0) & (d2 >= 0) & (d3 >= 0))
-                          | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0)))
-            widest[(px, py)] = float(np.where(free, area, 0.0).max())
+    B = _boundary_points(96)
+    widest = {(px, py): _widest_free_triangle(np.array([px, py]), B, V)
+              for px in (0.0, 0.5, 1.0) for py in (0.0, 0.5, 1.0)}
     assert max(widest.values()) <= corner
     assert widest[(0.0, 0.0)] > gx.min() / 2 + 0.03    # not the edge strip's 0.056
 
@@ -1593,25 +1601,8 @@ def test_lazy_hidden_share_holds_the_widest_value_free_triangle():
     gx = _gauss(3)[0]
     own = _hidden_share(gx)[2]
     V = np.array([(x, y) for x in gx for y in gx])
-    s = (np.arange(48) + 0.5) / 48
-    z, o = np.zeros_like(s), np.ones_like(s)
-    B = np.concatenate([np.c_[s, z], np.c_[o, s], np.c_[s, o], np.c_[z, s],
-                        [[0, 0], [1, 0], [1, 1], [0, 1]]])
-    A, C = B[:, None, :], B[None, :, :]
-
-    def cross(p, q, r):
-        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
-
-    widest = 0.0
-    for p in B[::3]:
-        area = 0.5 * np.abs(cross(p, A, C))
-        free = np.ones(area.shape, bool)
-        for v in V:
-            d1, d2, d3 = cross(p, A, v), cross(A, C, v), cross(C, p, v)
-            free &= ~(((d1 >= 0) & (d2 >= 0) & (d3 >= 0))
-                      | ((d1 <= 0) & (d2 <= 0) & (d3 <= 0)))
-        widest = max(widest, float(np.where(free, area, 0.0).max()))
+    B = _boundary_points(48)
+    widest = max(_widest_free_triangle(p, B, V) for p in B[::3])
     assert widest <= own
     assert widest > _hidden_share(gx)[1]     # wider than a tested leaf's 0.194
 
