@@ -412,13 +412,11 @@ class Model:
         """Solid ``index`` fitted again, to ``relative_tolerance`` of its own diagonal, from
         the OCCT solid kept at import (the file is not read again), as a one-solid model
         (this one is not changed)."""
-        if self._occt_solids is None:
-            raise RuntimeError("the OCCT solids are not kept on this model (pickled copy?)")
+        shape = self.occt_solid(index)
         rel = float(relative_tolerance)
         if not (rel > 0.0 and math.isfinite(rel)):
             raise CadImportError(f"{self.path}: fit tolerance must be positive, got {rel}")
         sol = self.solids[index]
-        shape = self._occt_solids[index]
         it = _SolidItem(sol.name, sol.path, shape, sol.note, _bbox_corners([shape]))
         return _fit_solids(self.path, [it], None, rel, [], time.perf_counter(),
                            self.file_unit, self.length_scale, self.all_solid_names,

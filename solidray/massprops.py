@@ -1875,8 +1875,8 @@ class QuadratureResult:
         (cells tested that were not uniform, kink models, fold models, hidden leaves).
     parts : dict of str -> (10,) float
         The quadrature estimate's parts over the leaves: 'difference' (factor x
-        |cell - children|, a lazy leaf's factor x |its two rules' difference|), 'model' (kink/fold models' uncertainty), 'charge' (hidden
-        structure).
+        |cell - children|, a lazy leaf's factor x |its two rules' difference|), 'model'
+        (kink/fold models' uncertainty), 'charge' (hidden structure).
     leaf_model : (k,) int
         Per leaf: 0 no singular model, 1 a kink model, 2 a fold model.
     leaf_hidden : (k,) bool
@@ -2396,7 +2396,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         total = s.sum()
         # The stopping test is on the propagated estimates (what is reported): the
         # quadrature and inconsistent-ray terms plus the Newton term of the rays in use
-        r_q = _budget_ratio(leaf_val.sum(axis=0), leaf_err_all.sum(axis=0) + leaf_B[:, 2].sum(axis=0),
+        r_q = _budget_ratio(leaf_val.sum(axis=0),
+                            leaf_err_all.sum(axis=0) + leaf_B[:, 2].sum(axis=0),
                             frame, scale, tolerance, volume_only)
         if progress is not None:
             progress(counts["rays"], r_q / q_share)
@@ -2445,7 +2446,8 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # A split leaf's children are tested next (their own children cast); a lazy leaf
         # split is itself tested
         new = leaf_kids[split & ~leaf_lazy].ravel()
-        frontier = np.concatenate([new, leaf_cell[split & leaf_lazy]])
+        retest = leaf_cell[split & leaf_lazy]
+        frontier = np.concatenate([new, retest])
         keep = ~split
         leaf_cell, leaf_kids = leaf_cell[keep], leaf_kids[keep]
         leaf_err, leaf_val, leaf_force = leaf_err[keep], leaf_val[keep], leaf_force[keep]
@@ -2460,9 +2462,11 @@ def integrate_rays(cast, frame: RayFrame, tolerance: float, *, volume_only=False
         # if that matters (a split; forced while coarse where a ray on its boundary sees
         # another structure)
         if mid >= 0 and new.size:
-            lz = new[uni_l.rows[new] & (sig_l.rows[new] != -1) & (lvl_l.rows[new] >= lazy_level)]
+            to_lazy = (uni_l.rows[new] & (sig_l.rows[new] != -1)
+                       & (lvl_l.rows[new] >= lazy_level))
+            lz = new[to_lazy]
             if lz.size:
-                frontier = frontier[~np.isin(frontier, lz)]
+                frontier = np.concatenate([new[~to_lazy], retest])
                 cc = corner_rule(lz)
                 Ql, Bl = Q_l.rows[lz], B_l.rows[lz]
                 nz = lz.shape[0]
@@ -2854,7 +2858,6 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
         for major, minor, is_i in ((gi, gj, True), (gj, gi, False)):
             if is_i:
                 # (the store's own order: its keys are gi * kmul + gj, sorted)
-                o = np.arange(keys.shape[0])
                 ks, ss = keys, sg
             else:
                 kk = major * kmul + minor
@@ -2870,12 +2873,12 @@ def _hidden_structure(cells, kids, lvl, ci, cj, sigf, csig, Tf, corners, top,
                 rr = np.maximum(right - 1, 0)
                 differ = has & ((chg[rr] - chg[ll] != 0) | (ss[ll] != want))
                 bad |= differ
-                ranges.append((ks, ss, o, left, right, differ, is_i))
+                ranges.append((ks, ss, left, right, differ, is_i))
         for q in np.flatnonzero(bad):
             leaf = idx[q]
             vT = Tf[kids[leaf]].reshape(-1, 3)
             worst = np.zeros(3)
-            for ks, ss, o, left, right, differ, is_i in ranges:
+            for ks, ss, left, right, differ, is_i in ranges:
                 if not differ[q]:
                     continue
                 for p in range(left[q], right[q]):
@@ -3593,10 +3596,14 @@ def _refit_part(part, fit_rel, ratio):
     label, sm, _, _ = part
     new = max(tolerances.FIT_TOLERANCE_MIN_REL,
               fit_rel * tolerances.MASSPROPS_REFIT_TARGET / ratio)
-    if not new < fit_rel or getattr(sm, "_occt_solids", None) is None:
+    if not new < fit_rel or not hasattr(sm, "occt_solid"):
         return None, None, []
     # (a one-solid model, already at this solid's own scale; its fit's warnings are all
     # about this solid)
+    try:
+        sm.occt_solid(0)
+    except RuntimeError:        # no OCCT solid kept (a pickled model)
+        return None, None, []
     again = sm.refit(0, new)
     return _part_of(again, label), new, list(again.warnings)
 

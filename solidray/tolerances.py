@@ -297,6 +297,15 @@ MASSPROPS_QUADRATURE_FLOOR = 0.25
 #: the actual errors with this factor.
 MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 
+#: ...and for a cell that holds a step (two structure groups whose chords do not meet: a
+#: wall along the rays, which massprops.choose_direction turns away from where it is much
+#: of a solid's surface, but a small one, or one along a direction given, remains): the
+#: chord jumps, the error is the band between the groups, and of it two of the four
+#: children hold half each, r = 1/2, r / (1 - r) = 1.  (Session
+#: 13: a sealed void along the rays straddled by them came out 1.07x its estimate with
+#: 0.55.)
+MASSPROPS_STEP_ERROR_FACTOR = 1.0
+
 #: A lazy leaf (massprops.integrate_rays): a new child cell whose own 3 x 3 rays and four
 #: corners all see one structure is valued by its own rule, without casting its children,
 #: once it is 2**-MASSPROPS_LAZY_LEVELS of the plane or finer (coarser ones are tested as
@@ -306,21 +315,14 @@ MASSPROPS_CHILD_ERROR_FACTOR = 0.55
 #: smooth; a lazy leaf whose charge matters is tested like any other (its children cast);
 #: one that a ray on its boundary sees another structure in is charged for it as any leaf
 #: is (the widest gap between its own rows, 0.387 of it), and tested regardless while its
-#: rays are coarser than MASSPROPS_UNMODELLED_LEVELS.  Measured on the
-#: uniform leaves of filleted_bracket, vase, tiny_part and cylinder at 1e-6 (their
-#: children's sums as the truth): summed over the leaves that stay lazy, the actual error
-#: of the own rule is 100-200x below this charge.
+#: rays are coarser than MASSPROPS_UNMODELLED_LEVELS.  Measured (session 23, a scratch
+#: copy of integrate_rays that kept its final leaves, not a command of the project) on
+#: the uniform leaves of filleted_bracket, vase, tiny_part and cylinder at 1e-6, their
+#: children's sums as the truth: summed over the leaves that stay lazy, the actual error
+#: of the own rule is 100-200x below this charge; bench/massprops.py and bench/sweep.py
+#: check the estimates against OCCT.
 MASSPROPS_LAZY_ERROR_FACTOR = 1.0
 MASSPROPS_LAZY_LEVELS = 6
-
-#: ...and for a cell that holds a step (two structure groups whose chords do not meet: a
-#: wall along the rays, which massprops.choose_direction turns away from where it is much
-#: of a solid's surface, but a small one, or one along a direction given, remains): the
-#: chord jumps, the error is the band between the groups, and of it two of the four
-#: children hold half each, r = 1/2, r / (1 - r) = 1.  (Session
-#: 13: a sealed void along the rays straddled by them came out 1.07x its estimate with
-#: 0.55.)
-MASSPROPS_STEP_ERROR_FACTOR = 1.0
 
 #: A solid whose fit term alone (area x fit error per face, propagated like the estimate)
 #: would take more than this share of the tolerance, measured on the base cells, is
